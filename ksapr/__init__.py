@@ -1,0 +1,32 @@
+"""ksapr — keyframe selection for absolute pose regression (KS-APR), from paper to phone.
+
+Subpackages: :mod:`ksapr.export` (models → ONNX, datasets → ``.ksdb``), :mod:`ksapr.runtime`
+(the on-device reference pipeline, no torch), :mod:`ksapr.device_bench` (``ksapr-bench``) and
+:mod:`ksapr.unity_bridge` (Unity bundle).
+"""
+from ksapr.errors import (
+    BundleError,
+    ConventionMismatchError,
+    DatabaseFormatError,
+    DatasetError,
+    JoinError,
+    KsaprError,
+    ModelExportError,
+    PoseError,
+    PoseFileError,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "__version__",
+    "BundleError",
+    "ConventionMismatchError",
+    "DatabaseFormatError",
+    "DatasetError",
+    "JoinError",
+    "KsaprError",
+    "ModelExportError",
+    "PoseError",
+    "PoseFileError",
+]

@@ -1,0 +1,64 @@
+"""Shared CLI plumbing: one-line errors with exit code 2, JSON output, tables."""
+from __future__ import annotations
+
+import functools
+import json
+import math
+import sys
+
+from ksapr.errors import KsaprError
+
+EXIT_USAGE = 2
+EXIT_INTERNAL = 1
+
+
+def cli_entry(fn):
+    """Wrap a ``main(argv) -> int`` so user errors print one line (exit 2), never a traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(argv=None):
+        try:
+            return fn(argv) or 0
+        except KsaprError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_USAGE
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            return 130
+        except BrokenPipeError:
+            return 0
+
+    return wrapper
+
+
+def _clean(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    return o
+
+
+def dumps(obj) -> str:
+    """JSON with NaN/inf as null (strict JSON readers reject NaN)."""
+    return json.dumps(_clean(obj), allow_nan=False)
+
+
+def fmt(v, spec: str) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return format(v, spec)
+
+
+def accuracy_table(rows: list[tuple[str, dict]]) -> str:
+    """The paper's table: n, median t / r, high / medium / low accuracy (%)."""
+    head = f"{'':<18}{'n':>7}{'median t':>11}{'median r':>11}{'0.25m,2°':>10}{'0.5m,5°':>10}{'5m,10°':>10}"
+    lines = [head, f"{'':<18}{'':>7}{'(m)':>11}{'(°)':>11}{'%':>10}{'%':>10}{'%':>10}"]
+    for label, a in rows:
+        lines.append(
+            f"{label:<18}{a['n']:>7}{fmt(a['median_t'], '.2f'):>11}{fmt(a['median_r'], '.2f'):>11}"
+            f"{fmt(a['high'], '.1f'):>10}{fmt(a['medium'], '.1f'):>10}{fmt(a['low'], '.1f'):>10}"
+        )
+    return "\n".join(lines)

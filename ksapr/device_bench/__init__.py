@@ -1,0 +1,1 @@
+"""``ksapr-bench``: a per-stage CPU profile of the runtime, reported next to the paper's figures."""

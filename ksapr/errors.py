@@ -1,0 +1,42 @@
+"""Typed errors. Every user-facing failure is a :class:`KsaprError` subclass.
+
+CLIs catch ``KsaprError`` and print ``error: <message>`` on one line with exit code 2; any other
+exception is an internal bug (exit 1).
+"""
+from __future__ import annotations
+
+
+class KsaprError(Exception):
+    """Base class of every error ksapr raises on bad input."""
+
+
+class PoseError(KsaprError, ValueError):
+    """A pose or quaternion is unusable (non-finite, zero norm, wrong shape)."""
+
+
+class PoseFileError(KsaprError):
+    """A pose file is missing or malformed; the message names the file and line."""
+
+
+class JoinError(KsaprError):
+    """Predictions and ground truth do not line up by image name."""
+
+
+class DatasetError(KsaprError):
+    """A dataset folder is missing, of an unknown layout, or inconsistent."""
+
+
+class DatabaseFormatError(KsaprError):
+    """A ``.ksdb`` file is corrupt, truncated, of another format, or of an unsupported version."""
+
+
+class ModelExportError(KsaprError):
+    """A model cannot be built, loaded, exported or verified."""
+
+
+class ConventionMismatchError(KsaprError):
+    """Model and database disagree on pose frame or camera axes."""
+
+
+class BundleError(KsaprError):
+    """A Unity bundle is inconsistent or cannot be written."""

@@ -1,0 +1,7 @@
+"""``python -m ksapr.runtime.cli_eval`` — same as the ``ksapr-eval`` console script."""
+import sys
+
+from ksapr.runtime.cli import eval_main
+
+if __name__ == "__main__":
+    sys.exit(eval_main())

@@ -1,0 +1,1 @@
+"""Unity bridge: a drop-in bundle (model, database, manifest, C# scripts) for Unity + OpenCVforUnity."""
