@@ -1,0 +1,140 @@
+"""``ksapr-export``: ``db`` (dataset → .ksdb), ``inspect`` (check a .ksdb)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ksapr.cli_util import cli_entry, dumps
+from ksapr.errors import KsaprError
+
+
+def _add_db(sub):
+    p = sub.add_parser("db", help="pack a dataset's pose-labelled training images into a .ksdb")
+    p.add_argument("dataset", help="dataset folder (7-Scenes scene, Cambridge scene, NeRF folder or image root)")
+    p.add_argument("--out", required=True, help="output .ksdb file (written atomically)")
+    p.add_argument("--layout", default="auto", choices=["auto", "7scenes", "cambridge", "posefile", "nerf"])
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--poses", help="pose file; with --layout posefile the images to pack, else replaces poses by name")
+    p.add_argument("--pose-frame", help="override the recorded pose frame (free text)")
+    p.add_argument("--camera-axes", choices=["opencv", "opengl"], help="override the recorded camera axes")
+    p.add_argument("--encoding", default="jpeg", choices=["jpeg", "png", "raw"])
+    p.add_argument("--quality", type=int, help="JPEG quality 1-100 (default 85) or PNG level 0-9 (default 3)")
+    p.add_argument("--features", default="sift", choices=["sift", "none"])
+    p.add_argument("--max-features", type=int, default=0, help="keep the N strongest keypoints (0 = all)")
+    p.add_argument("--keypoints", default="float32", choices=["float32", "float16"], help="keypoint storage dtype")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("RESIZE", "CROP"), default=(384, 380))
+    p.add_argument("--dth", type=float, help="d_th (default per layout: 7scenes 0.2, cambridge 1.5)")
+    p.add_argument("--gamma", type=int, help="γ (default per layout: 7scenes 30, cambridge 20; --calibrate sets it)")
+    p.add_argument("--ratio", type=float, help="Lowe ratio (default 0.7; 0.5 for repetitive scenes)")
+    p.add_argument("--calibrate", action="store_true", help="suggest γ from far-apart training pairs (paper §3.5)")
+    p.add_argument("--calibration-pairs", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--strict", action="store_true", help="a listed image file that is missing is an error")
+    p.add_argument("--allow-missing", action="store_true", help="with --poses: drop images without a pose")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_inspect(sub):
+    p = sub.add_parser("inspect", help="check every checksum of a .ksdb and describe it")
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true")
+
+
+def run_db(a) -> int:
+    from ksapr.export.datasets import load_dataset
+    from ksapr.export.dbpack import PackOptions, pack_dataset
+    from ksapr.runtime.features import FeatureOptions
+
+    ds = load_dataset(a.dataset, a.layout, a.split, a.poses, a.strict, a.allow_missing)
+    if a.pose_frame:
+        ds.pose_frame = a.pose_frame
+    if a.camera_axes:
+        ds.camera_axes = a.camera_axes
+    d = ds.defaults
+    img = FeatureOptions(resize=a.image_size[0], crop=a.image_size[1])
+    feats = None if a.features == "none" else FeatureOptions(
+        resize=a.image_size[0], crop=a.image_size[1], detector=a.features, max_features=a.max_features)
+    quality = a.quality if a.quality is not None else (3 if a.encoding == "png" else 85)
+    opts = PackOptions(
+        encoding=a.encoding, quality=quality, features=feats, image=img, keypoint_dtype=a.keypoints,
+        d_th=a.dth if a.dth is not None else d.d_th,
+        gamma=a.gamma if a.gamma is not None else (None if a.calibrate else d.gamma),
+        ratio=a.ratio if a.ratio is not None else d.ratio, calibrate=a.calibrate,
+        calibration_pairs=a.calibration_pairs, seed=a.seed, workers=max(1, a.workers),
+        progress=not (a.quiet or a.json),
+    )
+    s = pack_dataset(ds, a.out, opts)
+    if a.json:
+        print(dumps({"out": str(s.path), "n_images": s.n_images, "missing_images": s.n_missing,
+                     "file_bytes": s.file_bytes, "image_bytes": s.image_bytes, "feature_bytes": s.feature_bytes,
+                     "seconds": s.seconds, "gamma": s.gamma, "calibration": s.calibration}))
+    else:
+        if s.calibration:
+            c = s.calibration
+            if c.get("suggested_gamma") is None:
+                print(f"calibration: {c['note']}")
+            else:
+                print(f"calibration: {c['pairs']} pairs farther apart than d_th={opts.d_th}: good matches "
+                      f"p50 {c['p50']:.0f}, p90 {c['p90']:.0f}, p99 {c['p99']:.0f}, max {c['max']} "
+                      f"→ suggested γ = {c['suggested_gamma']}")
+        print(s.line())
+    return 0
+
+
+def inspect_info(path) -> dict:
+    from ksapr.runtime.database import open_database
+
+    with open_database(path) as db:
+        db.verify()
+        m = db.metadata
+        sec = db.section_bytes()
+        return {
+            "file": str(path), "n_images": db.n, "image_size": list(db.image_size), "encoding": db.encoding,
+            "features": m["feature_detector"] or None, "n_keypoints_total": db.n_keypoints(),
+            "image_bytes": sec["image_bytes"], "feature_bytes": sec["feature_bytes"], "file_bytes": db.file_bytes,
+            "params": {"d_th": db.params.d_th, "gamma": db.params.gamma, "ratio": db.params.ratio},
+            "pose_frame": m["pose_frame"], "camera_axes": m["camera_axes"], "scene": m["scene"],
+            "source_layout": m["source_layout"], "missing_images": m["extra"].get("missing_images"),
+            "calibration": m["calibration"], "tool_version": m["tool_version"],
+            "format_version": m["format_version"], "checksum_ok": True,
+        }
+
+
+def run_inspect(a) -> int:
+    info = inspect_info(a.file)
+    if a.json:
+        print(dumps(info))
+        return 0
+    n = max(info["n_images"], 1)
+    p = info["params"]
+    print(f"{info['file']}: {info['n_images']} images {info['image_size'][0]}x{info['image_size'][1]} "
+          f"{info['encoding']}, scene {info['scene']!r} ({info['source_layout']})")
+    print(f"  features: {info['features'] or 'none'} ({info['n_keypoints_total']} keypoints)")
+    print(f"  bytes: images {info['image_bytes'] / n / 1024:.1f} KiB/image, features "
+          f"{info['feature_bytes'] / n / 1024:.1f} KiB/image, file {info['file_bytes'] / 1e6:.2f} MB")
+    print(f"  params: d_th {p['d_th']:g}, γ {p['gamma']}, ratio {p['ratio']:g}")
+    print(f"  poses: frame {info['pose_frame']!r}, camera axes {info['camera_axes']}")
+    if info["missing_images"]:
+        print(f"  {info['missing_images']} listed image(s) were missing at packing time")
+    print("  checksums: ok")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="ksapr-export", description="Export APR models and databases for KS-APR.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    _add_db(sub)
+    _add_inspect(sub)
+    return ap
+
+
+@cli_entry
+def main(argv=None) -> int:
+    a = parser().parse_args(argv)
+    return {"db": run_db, "inspect": run_inspect}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

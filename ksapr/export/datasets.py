@@ -1,0 +1,273 @@
+"""Dataset readers: a dataset folder → frames (name, image path, camera-to-world pose).
+
+Layouts (auto-detected by :func:`detect_layout`):
+
+* ``7scenes`` — ``seq-XX/frame-NNNNNN.color.png`` + ``frame-NNNNNN.pose.txt`` (4×4 camera-to-world),
+  splits from ``TrainSplit.txt`` / ``TestSplit.txt`` (``sequence1`` → ``seq-01``).
+* ``cambridge`` — ``dataset_train.txt`` / ``dataset_test.txt``: 3 header lines, then
+  ``seqN/frameNNNNN.png X Y Z W P Q R`` with the camera centre and a **world-to-camera**
+  quaternion; the reader stores the camera-to-world quaternion (its conjugate).
+* ``nerf`` — ``transforms.json`` (or ``transforms_{split}.json``): ``frames[].file_path`` and
+  ``transform_matrix`` (4×4 camera-to-world, OpenGL camera axes).  Listed files that do not exist
+  are counted and skipped (``strict=True`` makes that an error).
+* ``posefile`` — an image root plus a pose file ``image_name x y z qw qx qy qz`` whose names are
+  paths relative to the root.
+
+Readers keep the dataset's native frame and axes and say so in :class:`Dataset` (``pose_frame``,
+``camera_axes``, ``pose_note``); nothing is converted silently.  ``poses=`` replaces the reader's
+poses by image name — build the database in the frame your APR predicts in.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ksapr.errors import DatasetError, PoseError
+from ksapr.pose import matrix_to_pose, normalize_quat, quat_conjugate
+from ksapr.posefile import PoseSet, parse_pose_lines, read_poses
+
+LAYOUTS = ("7scenes", "cambridge", "nerf", "posefile")
+SPLITS = ("train", "test", "all")
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+@dataclass(frozen=True)
+class KsDefaults:
+    """Per-layout KS-APR defaults (``d_th`` in scene units)."""
+
+    d_th: float
+    gamma: int
+    ratio: float
+
+
+#: Named configurations, hloc-``confs`` style.
+KS_DEFAULTS = {
+    "7scenes": KsDefaults(0.2, 30, 0.7),
+    "cambridge": KsDefaults(1.5, 20, 0.7),
+    "nerf": KsDefaults(1.0, 30, 0.7),
+    "posefile": KsDefaults(0.2, 30, 0.7),
+}
+
+
+@dataclass
+class Dataset:
+    layout: str
+    root: Path
+    scene: str
+    split: str
+    names: list[str]
+    paths: list[Path]
+    poses: PoseSet
+    pose_frame: str
+    camera_axes: str
+    pose_note: str = ""
+    missing: list[str] = field(default_factory=list)  # listed but absent image files
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @property
+    def defaults(self) -> KsDefaults:
+        return KS_DEFAULTS[self.layout]
+
+
+def detect_layout(root: Path, poses: str | None = None) -> str:
+    if (root / "TrainSplit.txt").is_file() or (root / "TestSplit.txt").is_file():
+        return "7scenes"
+    if (root / "dataset_train.txt").is_file() or (root / "dataset_test.txt").is_file():
+        return "cambridge"
+    if list(root.glob("transforms*.json")):
+        return "nerf"
+    if poses is not None:
+        return "posefile"
+    raise DatasetError(
+        f"{root}: cannot tell the dataset layout (no TrainSplit.txt, dataset_train.txt or "
+        "transforms.json); pass --layout, or --layout posefile --poses FILE"
+    )
+
+
+def _split_files(split: str, train: str, test: str) -> list[str]:
+    return {"train": [train], "test": [test], "all": [train, test]}[split]
+
+
+def _read_7scenes(root: Path, split: str, strict: bool):
+    seqs: list[str] = []
+    for fn in _split_files(split, "TrainSplit.txt", "TestSplit.txt"):
+        p = root / fn
+        if not p.is_file():
+            raise DatasetError(f"{p}: split file missing (7-Scenes layout)")
+        for lineno, line in enumerate(p.read_text().splitlines(), 1):
+            line = line.strip()
+            if not line:
+                continue
+            m = re.fullmatch(r"sequence(\d+)", line)
+            if not m:
+                raise DatasetError(f"{p}:{lineno}: expected 'sequenceN', got {line!r}")
+            seqs.append(f"seq-{int(m.group(1)):02d}")
+    names, paths, mats, missing = [], [], [], []
+    for seq in seqs:
+        d = root / seq
+        if not d.is_dir():
+            raise DatasetError(f"{d}: sequence folder listed in the split file does not exist")
+        for img in sorted(d.glob("frame-*.color.png")):
+            pose_file = img.with_name(img.name.replace(".color.png", ".pose.txt"))
+            name = f"{seq}/{img.name}"
+            if not pose_file.is_file():
+                if strict:
+                    raise DatasetError(f"{pose_file}: pose file missing for {name}")
+                missing.append(name)
+                continue
+            try:
+                m = np.loadtxt(pose_file, dtype=np.float64)
+            except ValueError as e:
+                raise DatasetError(f"{pose_file}: not a 4x4 matrix of numbers ({e})") from None
+            if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+                raise DatasetError(f"{pose_file}: expected a finite 4x4 camera-to-world matrix, got shape {m.shape}")
+            names.append(name)
+            paths.append(img)
+            mats.append(m)
+    t, q = matrix_to_pose(np.array(mats).reshape(-1, 4, 4)) if mats else (np.zeros((0, 3)), np.zeros((0, 4)))
+    return names, paths, PoseSet(names, t, q, str(root)), "7scenes-native (KinectFusion world)", "opencv", \
+        "from frame-*.pose.txt (4x4 camera-to-world)", missing
+
+
+def _read_cambridge(root: Path, split: str, strict: bool):
+    names, paths, vals = [], [], []
+    for fn in _split_files(split, "dataset_train.txt", "dataset_test.txt"):
+        p = root / fn
+        if not p.is_file():
+            raise DatasetError(f"{p}: split file missing (Cambridge layout)")
+        lines = p.read_text().splitlines()
+        body = parse_pose_lines(["" if i < 3 else l for i, l in enumerate(lines)], str(p))
+        names += body.names
+        vals.append((body.t, body.q))
+    t = np.concatenate([v[0] for v in vals]) if vals else np.zeros((0, 3))
+    q = np.concatenate([v[1] for v in vals]) if vals else np.zeros((0, 4))
+    q = quat_conjugate(q)  # world-to-camera → camera-to-world
+    paths = [root / n for n in names]
+    keep, missing = _existing(names, paths, strict, root)
+    return ([names[i] for i in keep], [paths[i] for i in keep], PoseSet([names[i] for i in keep], t[keep], q[keep], str(root)),
+            "cambridge-native (VisualSFM reconstruction)", "opencv",
+            "dataset_*.txt stores camera centre + world-to-camera quaternion; stored conjugated (camera-to-world)",
+            missing)
+
+
+def _existing(names, paths, strict, root):
+    keep, missing = [], []
+    for i, p in enumerate(paths):
+        if p.is_file():
+            keep.append(i)
+        elif strict:
+            raise DatasetError(f"{p}: image listed in the dataset does not exist (--strict)")
+        else:
+            missing.append(names[i])
+    return np.asarray(keep, dtype=np.int64), missing
+
+
+def _read_nerf(root: Path, split: str, strict: bool):
+    files = {s: root / f"transforms_{s}.json" for s in ("train", "test", "val")}
+    if files["train"].is_file() and split != "all":
+        chosen = [files[split]]
+    elif files["train"].is_file():
+        chosen = [f for f in files.values() if f.is_file()]
+    elif (root / "transforms.json").is_file():
+        chosen = [root / "transforms.json"]  # one file: every split is all of its frames
+    else:
+        raise DatasetError(f"{root}: no transforms.json")
+    names, paths, mats = [], [], []
+    for fn in chosen:
+        try:
+            meta = json.loads(fn.read_text())
+            frames = meta["frames"]
+        except (ValueError, KeyError, TypeError) as e:
+            raise DatasetError(f"{fn}: not a NeRF transforms file ({e.__class__.__name__}: {e})") from None
+        for k, fr in enumerate(frames):
+            try:
+                rel = str(fr["file_path"])
+                m = np.asarray(fr["transform_matrix"], dtype=np.float64)
+            except (KeyError, TypeError, ValueError) as e:
+                raise DatasetError(f"{fn}: frames[{k}] lacks file_path / transform_matrix ({e})") from None
+            if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+                raise DatasetError(f"{fn}: frames[{k}].transform_matrix is not a finite 4x4 matrix")
+            rel = os.path.normpath(rel).replace(os.sep, "/")
+            p = fn.parent / rel
+            if not p.suffix:
+                for ext in IMAGE_EXTS:
+                    if p.with_suffix(ext).is_file():
+                        p, rel = p.with_suffix(ext), rel + ext
+                        break
+            names.append(rel)
+            paths.append(p)
+            mats.append(m)
+    t, q = matrix_to_pose(np.array(mats).reshape(-1, 4, 4)) if mats else (np.zeros((0, 3)), np.zeros((0, 4)))
+    keep, missing = _existing(names, paths, strict, root)
+    kn = [names[i] for i in keep]
+    return kn, [paths[i] for i in keep], PoseSet(kn, t[keep], q[keep], str(root)), \
+        "nerf transforms.json world", "opengl", "from transform_matrix (4x4 camera-to-world)", missing
+
+
+def _read_posefile(root: Path, split: str, strict: bool, poses: str | None):
+    if poses is None:
+        raise DatasetError("--layout posefile needs --poses FILE")
+    ps = read_poses(poses)
+    paths = [root / n for n in ps.names]
+    keep, missing = _existing(ps.names, paths, strict, root)
+    sub = ps.subset(keep)
+    return sub.names, [paths[i] for i in keep], sub, f"as in {Path(poses).name}", "opengl", \
+        f"poses from {Path(poses).name}", missing
+
+
+def load_dataset(
+    root: str | os.PathLike,
+    layout: str = "auto",
+    split: str = "train",
+    poses: str | None = None,
+    strict: bool = False,
+    allow_missing: bool = False,
+) -> Dataset:
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: dataset folder does not exist")
+    if split not in SPLITS:
+        raise DatasetError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+    if layout == "auto":
+        layout = detect_layout(root, poses)
+    if layout not in LAYOUTS:
+        raise DatasetError(f"unknown layout {layout!r}; choose one of auto, {', '.join(LAYOUTS)}")
+    try:
+        if layout == "posefile":
+            out = _read_posefile(root, split, strict, poses)
+        else:
+            out = {"7scenes": _read_7scenes, "cambridge": _read_cambridge, "nerf": _read_nerf}[layout](root, split, strict)
+    except PoseError as e:
+        raise DatasetError(f"{root}: bad pose in dataset ({e})") from None
+    names, paths, ps, frame, axes, note, missing = out
+    ds = Dataset(layout, root, root.name, split, names, paths, ps, frame, axes, note, missing)
+    if poses is not None and layout != "posefile":
+        ds = replace_poses(ds, read_poses(poses), allow_missing)
+    if len(ds) == 0:
+        raise DatasetError(f"{root}: no images found for split {split!r} ({layout} layout)")
+    return ds
+
+
+def replace_poses(ds: Dataset, poses: PoseSet, allow_missing: bool) -> Dataset:
+    """Use ``poses`` (by image name) instead of the reader's; an image absent from it is an error
+    unless ``allow_missing`` (then it is dropped and counted in ``missing``)."""
+    idx = poses.index()
+    absent = [n for n in ds.names if n not in idx]
+    if absent and not allow_missing:
+        raise DatasetError(
+            f"{len(absent)} dataset image(s) have no pose in {poses.source} (e.g. {', '.join(absent[:3])}); "
+            "pass --allow-missing to drop them"
+        )
+    keep = [i for i, n in enumerate(ds.names) if n in idx]
+    names = [ds.names[i] for i in keep]
+    sub = poses.subset([idx[n] for n in names])
+    return Dataset(ds.layout, ds.root, ds.scene, ds.split, names, [ds.paths[i] for i in keep], sub,
+                   f"as in {Path(poses.source).name}", ds.camera_axes,
+                   f"poses replaced from {Path(poses.source).name}", ds.missing + absent)

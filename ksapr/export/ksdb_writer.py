@@ -1,0 +1,164 @@
+"""Write ``.ksdb`` files (FlatBuffers, schema ``ksapr/schema/ksdb.fbs``) atomically."""
+from __future__ import annotations
+
+import os
+import zlib
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+
+import flatbuffers
+import numpy as np
+
+from ksapr import __version__
+from ksapr.io import atomic_write_bytes
+from ksapr.runtime.database import ENCODING_IDS, KEYPOINT_DTYPES
+from ksapr.schema import FILE_IDENTIFIER, FORMAT_VERSION
+from ksapr.schema.fb import Database as FDb
+from ksapr.schema.fb import Header as FHdr
+
+
+@dataclass
+class DatabaseContent:
+    """Everything a ``.ksdb`` holds, as arrays (``features`` is None for a database without them)."""
+
+    names: list[str]
+    positions: np.ndarray  # (N, 3)
+    rotations: np.ndarray  # (N, 4) wxyz, camera-to-world
+    images: list[bytes]  # encoded per ``encoding``
+    image_size: tuple[int, int]  # (width, height)
+    encoding: str = "jpeg"
+    jpeg_quality: int = -1
+    resize: int = 384
+    crop: int = 380
+    d_th: float = 0.2
+    gamma: int = 30
+    ratio: float = 0.7
+    features: list[tuple[np.ndarray, np.ndarray]] | None = None  # per image (K×2 xy, K×D uint8)
+    feature_detector: str = ""
+    feature_params_json: str = ""
+    max_features: int = 0
+    keypoint_dtype: str = "float32"
+    scene: str = ""
+    source_layout: str = ""
+    pose_frame: str = ""
+    camera_axes: str = "opencv"
+    pose_note: str = ""
+    calibration_json: str = ""
+    extra_json: str = ""
+    created_utc: str = field(default_factory=lambda: datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+
+
+def _crc(*arrays) -> int:
+    c = 0
+    for a in arrays:
+        c = zlib.crc32(np.ascontiguousarray(a).view(np.uint8), c)
+    return c
+
+
+def build_database(c: DatabaseContent) -> bytes:
+    n = len(c.names)
+    pos = np.ascontiguousarray(c.positions, dtype="<f4").reshape(n, 3).ravel()
+    rot = np.ascontiguousarray(c.rotations, dtype="<f4").reshape(n, 4).ravel()
+    name_bytes = [s.encode("utf-8") for s in c.names]
+    name_data = np.frombuffer(b"".join(name_bytes), dtype=np.uint8)
+    name_off = np.concatenate([[0], np.cumsum([len(b) for b in name_bytes])]).astype("<u4")
+    if len(c.images) != n:
+        raise ValueError(f"{len(c.images)} images for {n} names")
+    img_data = np.frombuffer(b"".join(bytes(b) for b in c.images), dtype=np.uint8)
+    img_off = np.concatenate([[0], np.cumsum([len(b) for b in c.images])]).astype("<u8")
+    img_crc = np.array([zlib.crc32(b) for b in c.images], dtype="<u4")
+    have_f = c.features is not None
+    if have_f:
+        kdt = np.dtype(KEYPOINT_DTYPES[c.keypoint_dtype]).newbyteorder("<")
+        kps = [np.ascontiguousarray(k, dtype=kdt).reshape(-1, 2) for k, _ in c.features]
+        des = [np.ascontiguousarray(d, dtype=np.uint8) for _, d in c.features]
+        dim = des[0].shape[1] if des and des[0].ndim == 2 else 128
+        des = [d.reshape(-1, dim) for d in des]
+        kp_data = np.concatenate([k.view(np.uint8).ravel() for k in kps]) if n else np.zeros(0, np.uint8)
+        de_data = np.concatenate([d.ravel() for d in des]) if n else np.zeros(0, np.uint8)
+        f_off = np.concatenate([[0], np.cumsum([len(k) for k in kps])]).astype("<u4")
+        f_crc = np.array([_crc(k, d) for k, d in zip(kps, des)], dtype="<u4")
+    else:
+        dim = 0
+        kp_data = de_data = np.zeros(0, np.uint8)
+        f_off = f_crc = np.zeros(0, "<u4")
+
+    # Header (nested buffer).
+    hb = flatbuffers.Builder(1024)
+    strs = {k: hb.CreateString(getattr(c, k)) for k in (
+        "feature_detector", "feature_params_json", "keypoint_dtype", "scene", "source_layout",
+        "pose_frame", "camera_axes", "pose_note", "calibration_json", "extra_json", "created_utc")}
+    tool = hb.CreateString(f"ksapr {__version__}")
+    FHdr.Start(hb)
+    FHdr.AddFormatVersion(hb, FORMAT_VERSION)
+    FHdr.AddNImages(hb, n)
+    FHdr.AddImageWidth(hb, int(c.image_size[0]))
+    FHdr.AddImageHeight(hb, int(c.image_size[1]))
+    FHdr.AddEncoding(hb, ENCODING_IDS[c.encoding])
+    FHdr.AddJpegQuality(hb, int(c.jpeg_quality))
+    FHdr.AddResize(hb, int(c.resize))
+    FHdr.AddCrop(hb, int(c.crop))
+    FHdr.AddDTh(hb, float(c.d_th))
+    FHdr.AddGamma(hb, int(c.gamma))
+    FHdr.AddRatio(hb, float(c.ratio))
+    FHdr.AddFeatureDetector(hb, strs["feature_detector"])
+    FHdr.AddFeatureParamsJson(hb, strs["feature_params_json"])
+    FHdr.AddMaxFeatures(hb, int(c.max_features))
+    FHdr.AddKeypointDtype(hb, strs["keypoint_dtype"])
+    FHdr.AddDescriptorDim(hb, int(dim))
+    FHdr.AddScene(hb, strs["scene"])
+    FHdr.AddSourceLayout(hb, strs["source_layout"])
+    FHdr.AddPoseFrame(hb, strs["pose_frame"])
+    FHdr.AddCameraAxes(hb, strs["camera_axes"])
+    FHdr.AddPoseNote(hb, strs["pose_note"])
+    FHdr.AddToolVersion(hb, tool)
+    FHdr.AddCreatedUtc(hb, strs["created_utc"])
+    FHdr.AddCalibrationJson(hb, strs["calibration_json"])
+    FHdr.AddExtraJson(hb, strs["extra_json"])
+    FHdr.AddPosesCrc32(hb, _crc(pos, rot))
+    FHdr.AddNamesCrc32(hb, _crc(name_data, name_off))
+    FHdr.AddBlobIndexCrc32(hb, _crc(img_off, img_crc, f_off, f_crc))
+    hb.Finish(FHdr.End(hb))
+    header = bytes(hb.Output())
+
+    b = flatbuffers.Builder(len(img_data) + len(kp_data) + len(de_data) + 4096)
+    vecs = {
+        "header": b.CreateByteVector(header),
+        "positions": b.CreateNumpyVector(pos),
+        "rotations": b.CreateNumpyVector(rot),
+        "name_data": b.CreateNumpyVector(name_data),
+        "name_offsets": b.CreateNumpyVector(name_off),
+        "image_data": b.CreateNumpyVector(img_data),
+        "image_offsets": b.CreateNumpyVector(img_off),
+        "image_crc32": b.CreateNumpyVector(img_crc),
+    }
+    if have_f:
+        vecs.update(
+            keypoint_data=b.CreateNumpyVector(kp_data), descriptor_data=b.CreateNumpyVector(de_data),
+            feature_offsets=b.CreateNumpyVector(f_off), feature_crc32=b.CreateNumpyVector(f_crc),
+        )
+    FDb.Start(b)
+    FDb.AddFormatVersion(b, FORMAT_VERSION)
+    FDb.AddHeader(b, vecs["header"])
+    FDb.AddHeaderCrc32(b, zlib.crc32(header))
+    FDb.AddPositions(b, vecs["positions"])
+    FDb.AddRotations(b, vecs["rotations"])
+    FDb.AddNameData(b, vecs["name_data"])
+    FDb.AddNameOffsets(b, vecs["name_offsets"])
+    FDb.AddImageData(b, vecs["image_data"])
+    FDb.AddImageOffsets(b, vecs["image_offsets"])
+    FDb.AddImageCrc32(b, vecs["image_crc32"])
+    if have_f:
+        FDb.AddKeypointData(b, vecs["keypoint_data"])
+        FDb.AddDescriptorData(b, vecs["descriptor_data"])
+        FDb.AddFeatureOffsets(b, vecs["feature_offsets"])
+        FDb.AddFeatureCrc32(b, vecs["feature_crc32"])
+    b.Finish(FDb.End(b), file_identifier=FILE_IDENTIFIER)
+    return bytes(b.Output())
+
+
+def write_database(path: str | os.PathLike, content: DatabaseContent) -> int:
+    """Build and write atomically; returns the file size in bytes."""
+    data = build_database(content)
+    atomic_write_bytes(path, data)
+    return len(data)

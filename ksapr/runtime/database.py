@@ -1,0 +1,389 @@
+"""Zero-copy, validated reader of ``.ksdb`` files (see ``ksapr/schema/ksdb.fbs``).
+
+The Python FlatBuffers runtime has no verifier, so this module checks every offset and length it
+uses before touching the bytes: a corrupt or truncated file raises :class:`DatabaseFormatError`,
+never ``struct.error``, garbage or a crash.
+
+Cost model: :func:`open_database` maps the file and checks the root table, the header (CRC32) and
+the vector bounds — O(1) in the number of images.  Poses, names and the blob index are checked
+(CRC32, monotonic offsets) on first use; each image / feature block on its first read.
+"""
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import struct
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ksapr.errors import DatabaseFormatError
+from ksapr.schema import FILE_IDENTIFIER, FORMAT_VERSION
+
+ENCODINGS = {0: "raw", 1: "jpeg", 2: "png"}
+ENCODING_IDS = {v: k for k, v in ENCODINGS.items()}
+KEYPOINT_DTYPES = {"float32": np.float32, "float16": np.float16}
+
+# Field slots (declaration order in ksdb.fbs) → kind.  Scalars: struct format; vectors: element
+# numpy dtype; "str": string.  Keep in the order of the schema (tests cross-check with flatc code).
+HEADER_FIELDS = [
+    ("format_version", "I"), ("n_images", "I"), ("image_width", "I"), ("image_height", "I"),
+    ("encoding", "B"), ("jpeg_quality", "i"), ("resize", "I"), ("crop", "I"),
+    ("d_th", "f"), ("gamma", "I"), ("ratio", "f"),
+    ("feature_detector", "str"), ("feature_params_json", "str"), ("max_features", "I"),
+    ("keypoint_dtype", "str"), ("descriptor_dim", "I"),
+    ("scene", "str"), ("source_layout", "str"), ("pose_frame", "str"), ("camera_axes", "str"),
+    ("pose_note", "str"), ("tool_version", "str"), ("created_utc", "str"), ("calibration_json", "str"),
+    ("extra_json", "str"), ("poses_crc32", "I"), ("names_crc32", "I"), ("blob_index_crc32", "I"),
+]
+HEADER_DEFAULTS = {"encoding": 1, "jpeg_quality": -1}
+DATABASE_FIELDS = [
+    ("format_version", "I"), ("header", np.uint8), ("header_crc32", "I"),
+    ("positions", np.float32), ("rotations", np.float32),
+    ("name_data", np.uint8), ("name_offsets", np.uint32),
+    ("image_data", np.uint8), ("image_offsets", np.uint64), ("image_crc32", np.uint32),
+    ("keypoint_data", np.uint8), ("descriptor_data", np.uint8),
+    ("feature_offsets", np.uint32), ("feature_crc32", np.uint32),
+]
+
+
+def _fail(msg: str, path) -> DatabaseFormatError:
+    return DatabaseFormatError(f"{path}: {msg}")
+
+
+class _Buf:
+    """Bounds-checked little-endian reads over a buffer."""
+
+    def __init__(self, buf, size: int, path):
+        self.buf, self.size, self.path = buf, size, path
+
+    def read(self, fmt: str, pos: int, what: str):
+        n = struct.calcsize("<" + fmt)
+        if pos < 0 or pos + n > self.size:
+            raise _fail(f"{what} at byte {pos} lies outside the file ({self.size} bytes); truncated or corrupt", self.path)
+        return struct.unpack_from("<" + fmt, self.buf, pos)[0]
+
+    def table(self, tpos: int, spec, what: str, base: int = 0) -> dict:
+        """Verify a table at ``tpos`` and return {name: scalar | (start, count) | str}."""
+        vt = tpos - self.read("i", tpos, f"{what} vtable offset")
+        vsize = self.read("H", vt, f"{what} vtable size")
+        tsize = self.read("H", vt + 2, f"{what} table size")
+        if vsize < 4 or vsize % 2 or vt + vsize > self.size or tsize < 4 or tpos + tsize > self.size:
+            raise _fail(f"{what} table header is corrupt", self.path)
+        out = {}
+        for i, (name, kind) in enumerate(spec):
+            slot = 4 + 2 * i
+            fo = self.read("H", vt + slot, f"{what}.{name} slot") if slot + 2 <= vsize else 0
+            if fo == 0:
+                out[name] = None
+                continue
+            fpos = tpos + fo
+            if isinstance(kind, str) and kind != "str":
+                if fo + struct.calcsize("<" + kind) > tsize:
+                    raise _fail(f"{what}.{name} lies outside its table", self.path)
+                out[name] = self.read(kind, fpos, f"{what}.{name}")
+                continue
+            if fo + 4 > tsize:
+                raise _fail(f"{what}.{name} lies outside its table", self.path)
+            vpos = fpos + self.read("I", fpos, f"{what}.{name} offset")
+            count = self.read("I", vpos, f"{what}.{name} length")
+            itemsize = 1 if kind == "str" else np.dtype(kind).itemsize
+            start = vpos + 4
+            end = start + count * itemsize + (1 if kind == "str" else 0)
+            if end > self.size:
+                raise _fail(f"{what}.{name}: {count} elements run past the end of the file; truncated or corrupt", self.path)
+            if start % itemsize:
+                raise _fail(f"{what}.{name} is misaligned", self.path)
+            if kind == "str":
+                if self.buf[start + count] != 0:
+                    raise _fail(f"{what}.{name} string is not NUL-terminated", self.path)
+                try:
+                    out[name] = bytes(self.buf[start:start + count]).decode("utf-8")
+                except UnicodeDecodeError:
+                    raise _fail(f"{what}.{name} is not valid UTF-8", self.path) from None
+            else:
+                out[name] = (start - base, count)
+        return out
+
+
+@dataclass(frozen=True)
+class KsParams:
+    """KS-APR decision parameters stored in the database."""
+
+    d_th: float
+    gamma: int
+    ratio: float
+
+
+class Database:
+    """An open ``.ksdb``.  Arrays are read-only views into the memory-mapped file."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        try:
+            f = open(self.path, "rb")
+        except FileNotFoundError:
+            raise DatabaseFormatError(f"{self.path}: no such database file") from None
+        except OSError as e:
+            raise DatabaseFormatError(f"{self.path}: cannot open ({e.strerror})") from None
+        with f:
+            size = os.fstat(f.fileno()).st_size
+            if size < 16:
+                raise _fail(f"file is {size} bytes; too small to be a .ksdb", self.path)
+            self._mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        self._buf = memoryview(self._mm)
+        self.file_bytes = size
+        b = _Buf(self._buf, size, self.path)
+        if bytes(self._buf[4:8]) != FILE_IDENTIFIER:
+            raise _fail(f"not a .ksdb file (identifier {bytes(self._buf[4:8])!r}, expected {FILE_IDENTIFIER!r})", self.path)
+        root = b.read("I", 0, "root offset")
+        f = b.table(root, DATABASE_FIELDS, "Database")
+        if f["format_version"] != FORMAT_VERSION:
+            raise _fail(f"format version {f['format_version']} is not supported (this ksapr reads {FORMAT_VERSION}); "
+                        "re-pack it with this version of ksapr-export db", self.path)
+        if f["header"] is None:
+            raise _fail("header is missing", self.path)
+        hs, hn = f["header"]
+        hbytes = self._buf[hs:hs + hn]
+        if zlib.crc32(hbytes) != f["header_crc32"]:
+            raise _fail("header checksum mismatch; the file is corrupt", self.path)
+        hb = _Buf(hbytes, hn, self.path)
+        h = hb.table(hb.read("I", 0, "header root offset"), HEADER_FIELDS, "Header")
+        for name, kind in HEADER_FIELDS:
+            if h[name] is None:
+                h[name] = "" if kind == "str" else HEADER_DEFAULTS.get(name, 0)
+        self.header = h
+        self._fields = f
+        self._validate_header()
+        self._checked: set[str] = set()
+        n = self.n = int(h["n_images"])
+        self._image_ok = np.zeros(n, dtype=bool)
+        self._feature_ok = np.zeros(n, dtype=bool)
+        self._names = None
+        want = {"positions": 3 * n, "rotations": 4 * n, "name_offsets": n + 1, "image_offsets": n + 1,
+                "image_crc32": n}
+        if self.has_features:
+            want.update(feature_offsets=n + 1, feature_crc32=n)
+        for name, count in want.items():
+            got = 0 if f[name] is None else f[name][1]
+            if got != count:
+                raise _fail(f"{name} has {got} entries, expected {count} for {n} images", self.path)
+
+    # -- low level ----------------------------------------------------------------------------
+    def _validate_header(self):
+        h = self.header
+        if h["encoding"] not in ENCODINGS:
+            raise _fail(f"unknown image encoding id {h['encoding']}", self.path)
+        if not (0 < h["image_width"] <= 16384 and 0 < h["image_height"] <= 16384):
+            raise _fail(f"implausible image size {h['image_width']}x{h['image_height']}", self.path)
+        if h["feature_detector"]:
+            if h["keypoint_dtype"] not in KEYPOINT_DTYPES:
+                raise _fail(f"unknown keypoint dtype {h['keypoint_dtype']!r}", self.path)
+            if not 0 < h["descriptor_dim"] <= 4096:
+                raise _fail(f"implausible descriptor_dim {h['descriptor_dim']}", self.path)
+        for k in ("calibration_json", "extra_json", "feature_params_json"):
+            if h[k]:
+                try:
+                    json.loads(h[k])
+                except ValueError:
+                    raise _fail(f"header field {k} is not valid JSON", self.path) from None
+
+    def _vec(self, name: str) -> np.ndarray:
+        spec = dict(DATABASE_FIELDS)[name]
+        if self._fields[name] is None:
+            return np.zeros(0, dtype=spec)
+        start, count = self._fields[name]
+        a = np.frombuffer(self._buf, dtype=np.dtype(spec).newbyteorder("<"), count=count, offset=start)
+        return a
+
+    def _crc(self, names) -> int:
+        c = 0
+        for nm in names:
+            c = zlib.crc32(self._vec(nm).view(np.uint8), c)
+        return c
+
+    def _check_once(self, key: str, names, expected: int):
+        if key in self._checked:
+            return
+        if self._crc(names) != expected:
+            raise _fail(f"{key} checksum mismatch; the file is corrupt", self.path)
+        self._checked.add(key)
+
+    def _offsets(self, name: str, total: int | None) -> np.ndarray:
+        """Offsets vector, checked to start at 0, never decrease and (if given) end at ``total``."""
+        o = self._vec(name)
+        if len(o) and (o[0] != 0 or np.any(o[1:] < o[:-1]) or (total is not None and int(o[-1]) != total)):
+            raise _fail(f"{name} do not start at 0, decrease, or do not end at {total}", self.path)
+        return o
+
+    def _blob_index(self):
+        if "blob index" in self._checked:
+            return
+        if self._crc(["image_offsets", "image_crc32", "feature_offsets", "feature_crc32"]) != \
+                self.header["blob_index_crc32"]:
+            raise _fail("blob index checksum mismatch; the file is corrupt", self.path)
+        self._offsets("image_offsets", len(self._vec("image_data")))
+        if self.has_features:
+            k = int(self._offsets("feature_offsets", None)[-1])
+            if len(self._vec("keypoint_data")) != k * 2 * self._kp_dtype.itemsize:
+                raise _fail("keypoint_data size does not match feature_offsets", self.path)
+            if len(self._vec("descriptor_data")) != k * self.header["descriptor_dim"]:
+                raise _fail("descriptor_data size does not match feature_offsets", self.path)
+        self._checked.add("blob index")
+
+    def _index(self, i) -> int:
+        if not isinstance(i, (int, np.integer)) or not 0 <= i < self.n:
+            raise IndexError(f"image index {i} out of range 0..{self.n - 1}")
+        return int(i)
+
+    # -- public API ---------------------------------------------------------------------------
+    @property
+    def has_features(self) -> bool:
+        return bool(self.header["feature_detector"])
+
+    @property
+    def _kp_dtype(self) -> np.dtype:
+        return np.dtype(KEYPOINT_DTYPES[self.header["keypoint_dtype"]])
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(N, 3) float32 camera-to-world positions (read-only view)."""
+        self._check_once("poses", ["positions", "rotations"], self.header["poses_crc32"])
+        return self._vec("positions").reshape(self.n, 3)
+
+    @property
+    def rotations(self) -> np.ndarray:
+        """(N, 4) float32 camera-to-world quaternions (qw, qx, qy, qz), read-only view."""
+        self._check_once("poses", ["positions", "rotations"], self.header["poses_crc32"])
+        return self._vec("rotations").reshape(self.n, 4)
+
+    @property
+    def names(self) -> list[str]:
+        if self._names is None:
+            self._check_once("names", ["name_data", "name_offsets"], self.header["names_crc32"])
+            data = self._vec("name_data")
+            off = self._offsets("name_offsets", len(data)).astype(np.int64)
+            raw = data.tobytes()
+            try:
+                self._names = [raw[a:b].decode("utf-8") for a, b in zip(off[:-1], off[1:])]
+            except UnicodeDecodeError:
+                raise _fail("an image name is not valid UTF-8", self.path) from None
+        return self._names
+
+    @property
+    def params(self) -> KsParams:
+        h = self.header
+        # Stored as float32; report the short decimal that was packed (0.7, not 0.699999988).
+        return KsParams(float(f"{h['d_th']:.7g}"), int(h["gamma"]), float(f"{h['ratio']:.7g}"))
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return int(self.header["image_width"]), int(self.header["image_height"])
+
+    @property
+    def encoding(self) -> str:
+        return ENCODINGS[self.header["encoding"]]
+
+    @property
+    def metadata(self) -> dict:
+        h = self.header
+        keys = ("scene", "source_layout", "pose_frame", "camera_axes", "pose_note", "tool_version",
+                "created_utc", "feature_detector", "max_features", "keypoint_dtype", "resize", "crop",
+                "jpeg_quality")
+        m = {k: h[k] for k in keys}
+        m["feature_params"] = json.loads(h["feature_params_json"]) if h["feature_params_json"] else {}
+        m["calibration"] = json.loads(h["calibration_json"]) if h["calibration_json"] else None
+        m["extra"] = json.loads(h["extra_json"]) if h["extra_json"] else {}
+        m["format_version"] = int(h["format_version"])
+        return m
+
+    def image_bytes(self, i: int) -> memoryview:
+        """The stored (encoded) bytes of image ``i``, CRC-checked on first read."""
+        i = self._index(i)
+        self._blob_index()
+        o = self._vec("image_offsets")
+        a, b = int(o[i]), int(o[i + 1])
+        start = self._fields["image_data"][0]
+        blob = self._buf[start + a:start + b]
+        if not self._image_ok[i]:
+            if zlib.crc32(blob) != int(self._vec("image_crc32")[i]):
+                raise _fail(f"image {i} checksum mismatch; the file is corrupt", self.path)
+            self._image_ok[i] = True
+        return blob
+
+    def image(self, i: int) -> np.ndarray:
+        """Decoded uint8 grayscale image ``(height, width)``."""
+        import cv2
+
+        blob = self.image_bytes(i)
+        w, h = self.image_size
+        if self.encoding == "raw":
+            if len(blob) != w * h:
+                raise _fail(f"raw image {i} has {len(blob)} bytes, expected {w * h}", self.path)
+            return np.frombuffer(blob, dtype=np.uint8).reshape(h, w)
+        img = cv2.imdecode(np.frombuffer(blob, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+        if img is None or img.shape != (h, w):
+            raise _fail(f"image {i} does not decode to a {w}x{h} grayscale image", self.path)
+        return img
+
+    def features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(keypoints K×2 float32/float16 view, descriptors K×D uint8 view) of image ``i``."""
+        if not self.has_features:
+            raise DatabaseFormatError(f"{self.path}: has no precomputed features; re-pack with --features sift")
+        i = self._index(i)
+        self._blob_index()
+        fo = self._vec("feature_offsets")
+        a, b = int(fo[i]), int(fo[i + 1])
+        kd = self._kp_dtype
+        dd = int(self.header["descriptor_dim"])
+        kp = self._vec("keypoint_data")[a * 2 * kd.itemsize:b * 2 * kd.itemsize]
+        de = self._vec("descriptor_data")[a * dd:b * dd]
+        if not self._feature_ok[i]:
+            if zlib.crc32(de, zlib.crc32(kp)) != int(self._vec("feature_crc32")[i]):
+                raise _fail(f"features of image {i} checksum mismatch; the file is corrupt", self.path)
+            self._feature_ok[i] = True
+        return kp.view(kd.newbyteorder("<")).reshape(-1, 2), de.reshape(-1, dd)
+
+    def n_keypoints(self) -> int:
+        if not self.has_features:
+            return 0
+        self._blob_index()
+        return int(self._vec("feature_offsets")[-1])
+
+    def section_bytes(self) -> dict:
+        return {
+            "image_bytes": len(self._vec("image_data")),
+            "feature_bytes": len(self._vec("keypoint_data")) + len(self._vec("descriptor_data")),
+        }
+
+    def verify(self) -> None:
+        """Check every checksum and every blob (what ``ksapr-export inspect`` does)."""
+        self.positions, self.names
+        self._blob_index()
+        for i in range(self.n):
+            self.image(i)
+            if self.has_features:
+                self.features(i)
+
+    def close(self):
+        try:
+            self._buf.release()
+            self._mm.close()
+        except BufferError:
+            pass  # views handed out still reference the map; it closes when they are gone
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __len__(self) -> int:
+        return self.n
+
+
+def open_database(path: str | os.PathLike) -> Database:
+    return Database(path)

@@ -1,0 +1,54 @@
+"""Regenerate (or, with ``--check``, compare) the committed flatc Python code of ``ksdb.fbs``.
+
+    python -m ksapr.schema.regen [--check] [--flatc PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import filecmp
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from ksapr.schema import SCHEMA_PATH
+
+GENERATED = SCHEMA_PATH.parent / "fb"
+
+
+def generate(flatc: str, out: Path) -> Path:
+    subprocess.run([flatc, "--python", "--python-typing", "-o", str(out), str(SCHEMA_PATH)], check=True)
+    return out / "ksapr" / "schema" / "fb"
+
+
+def diff(generated: Path) -> list[str]:
+    a = {p.name for p in generated.glob("*.py*")}
+    b = {p.name for p in GENERATED.glob("*.py*")}
+    bad = sorted(a ^ b)
+    bad += [n for n in sorted(a & b) if not filecmp.cmp(generated / n, GENERATED / n, shallow=False)]
+    return bad
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="only compare; exit 1 if out of sync")
+    ap.add_argument("--flatc", default=shutil.which("flatc") or "flatc")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = generate(args.flatc, Path(tmp))
+        bad = diff(gen)
+        if args.check:
+            if bad:
+                print("out of sync: " + ", ".join(bad), file=sys.stderr)
+                return 1
+            print("in sync")
+            return 0
+        shutil.rmtree(GENERATED, ignore_errors=True)
+        shutil.copytree(gen, GENERATED)
+    print(f"wrote {GENERATED}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Tiny synthetic datasets in the real layouts, generated inside the tests (no downloads)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ksapr.pose import pose_to_matrix, quat_conjugate
+
+WORLD = None
+
+
+def world_texture(seed: int = 0, size: int = 1400) -> np.ndarray:
+    """A SIFT-rich BGR texture: shapes, text and noise (seeded)."""
+    rng = np.random.default_rng(seed)
+    img = (rng.random((size, size, 3)) * 60 + 100).astype(np.uint8)
+    for _ in range(400):
+        c = tuple(int(v) for v in rng.integers(0, 255, 3))
+        x, y = (int(v) for v in rng.integers(0, size, 2))
+        k = rng.integers(0, 3)
+        if k == 0:
+            cv2.circle(img, (x, y), int(rng.integers(5, 40)), c, -1)
+        elif k == 1:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(5, 60)), y + int(rng.integers(5, 60))), c, -1)
+        else:
+            cv2.putText(img, str(int(rng.integers(0, 9999))), (x, y), cv2.FONT_HERSHEY_SIMPLEX,
+                        float(rng.uniform(0.5, 2.0)), c, 2)
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def view(tex: np.ndarray, x: float, y: float, size=(320, 240), scale_px=200.0) -> np.ndarray:
+    """The camera 'sees' a window of the texture whose position follows (x, y) in metres."""
+    h, w = tex.shape[:2]
+    cx = int(np.clip(w / 2 + x * scale_px, size[0] / 2, w - size[0] / 2))
+    cy = int(np.clip(h / 2 + y * scale_px, size[1] / 2, h - size[1] / 2))
+    return np.ascontiguousarray(tex[cy - size[1] // 2: cy + size[1] // 2, cx - size[0] // 2: cx + size[0] // 2])
+
+
+def trajectory(n: int, seed: int, span: float = 1.0):
+    rng = np.random.default_rng(seed)
+    s = np.linspace(0, 1, n)
+    t = np.stack([span * s - span / 2, 0.3 * np.sin(4 * s + seed), 0.05 * rng.normal(size=n)], 1)
+    yaw = 0.3 * s + 0.1 * seed
+    q = np.stack([np.cos(yaw / 2), np.zeros(n), np.sin(yaw / 2), np.zeros(n)], 1)
+    return t, q
+
+
+def make_7scenes(root: Path, seqs=(1, 2, 3), train=(1, 2), n=6, seed=0) -> Path:
+    tex = world_texture(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "TrainSplit.txt").write_text("".join(f"sequence{s}\n" for s in train))
+    (root / "TestSplit.txt").write_text("".join(f"sequence{s}\n" for s in seqs if s not in train))
+    for s in seqs:
+        d = root / f"seq-{s:02d}"
+        d.mkdir(exist_ok=True)
+        t, q = trajectory(n, s)
+        for i in range(n):
+            cv2.imwrite(str(d / f"frame-{i:06d}.color.png"), view(tex, t[i, 0], t[i, 1]))
+            np.savetxt(d / f"frame-{i:06d}.pose.txt", pose_to_matrix(t[i], q[i]))
+    return root
+
+
+def make_cambridge(root: Path, n=5, seed=1) -> Path:
+    tex = world_texture(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    for split, seq in (("train", 1), ("test", 2)):
+        t, q = trajectory(n, seq)
+        lines = ["Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z W P Q R]", ""]
+        (root / f"seq{seq}").mkdir(exist_ok=True)
+        for i in range(n):
+            name = f"seq{seq}/frame{i + 1:05d}.png"
+            cv2.imwrite(str(root / name), view(tex, t[i, 0], t[i, 1]))
+            w2c = quat_conjugate(q[i])
+            lines.append(name + " " + " ".join(f"{v:.9g}" for v in (*t[i], *w2c)))
+        (root / f"dataset_{split}.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def make_nerf(root: Path, n=6, missing=2, seed=2) -> Path:
+    tex = world_texture(seed)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    t, q = trajectory(n + missing, seed)
+    frames = []
+    for i in range(n + missing):
+        rel = f"images/{i:04d}.jpg"
+        if i < n:
+            cv2.imwrite(str(root / rel), view(tex, t[i, 0], t[i, 1]))
+        frames.append({"file_path": rel, "transform_matrix": pose_to_matrix(t[i], q[i]).tolist()})
+    (root / "transforms.json").write_text(json.dumps({"camera_angle_x": 0.8, "frames": frames}))
+    return root
