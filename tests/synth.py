@@ -90,3 +90,35 @@ def make_nerf(root: Path, n=6, missing=2, seed=2) -> Path:
         frames.append({"file_path": rel, "transform_matrix": pose_to_matrix(t[i], q[i]).tolist()})
     (root / "transforms.json").write_text(json.dumps({"camera_angle_x": 0.8, "frames": frames}))
     return root
+
+
+def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="", nan=False) -> Path:
+    """A tiny APR in the canonical interface (no torch): outputs ``pose`` (+ 0 × mean pixel)."""
+    import onnx
+    from onnx import TensorProto as TP
+    from onnx import helper
+
+    p = np.asarray(pose, dtype=np.float32).reshape(1, 7)
+    if nan:
+        p[0, 3:] = np.nan
+    nodes = [
+        helper.make_node("ReduceMean", ["image"], ["m"], axes=[1, 2, 3], keepdims=0),
+        helper.make_node("Unsqueeze", ["m", "ax"], ["m2"]),
+        helper.make_node("Mul", ["m2", "zero"], ["z"]),
+        helper.make_node("Add", ["z", "base"], ["pose"]),
+    ]
+    g = helper.make_graph(
+        nodes, "const_apr",
+        [helper.make_tensor_value_info("image", TP.FLOAT, ["N", 3, size[0], size[1]])],
+        [helper.make_tensor_value_info("pose", TP.FLOAT, ["N", 7])],
+        [helper.make_tensor("base", TP.FLOAT, [1, 7], p.ravel().tolist()),
+         helper.make_tensor("zero", TP.FLOAT, [], [0.0]), helper.make_tensor("ax", TP.INT64, [1], [1])],
+    )
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)])
+    meta = {"architecture": "const", "preprocess": json.dumps({"rule": "resize", "size": list(size)}),
+            "pose_frame": pose_frame, "camera_axes": camera_axes}
+    for k, v in meta.items():
+        e = m.metadata_props.add()
+        e.key, e.value = "ksapr." + k, v
+    onnx.save(m, str(path))
+    return path

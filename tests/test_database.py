@@ -10,7 +10,7 @@ import pytest
 
 from ksapr.errors import DatabaseFormatError, DatasetError
 from ksapr.export.cli import main as export_main
-from ksapr.export.datasets import load_dataset
+from ksapr.datasets import load_dataset
 from ksapr.export.dbpack import PackOptions, pack_dataset
 from ksapr.export.ksdb_writer import DatabaseContent, build_database
 from ksapr.pose import quat_conjugate, rotation_error_deg

@@ -43,7 +43,7 @@ def _add_inspect(sub):
 
 
 def run_db(a) -> int:
-    from ksapr.export.datasets import load_dataset
+    from ksapr.datasets import load_dataset
     from ksapr.export.dbpack import PackOptions, pack_dataset
     from ksapr.runtime.features import FeatureOptions
 

@@ -13,7 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ksapr.errors import DatasetError, KsaprError
-from ksapr.export.datasets import Dataset
+from ksapr.datasets import Dataset
 from ksapr.export.ksdb_writer import DatabaseContent, write_database
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions, preprocess
 from ksapr.runtime.matching import count_good_matches_gemm

@@ -1,12 +1,15 @@
-"""Console scripts of the runtime: ``ksapr-eval`` (and ``ksapr-run``)."""
+"""Console scripts of the runtime: ``ksapr-eval`` and ``ksapr-run``."""
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
+from pathlib import Path
 
 from ksapr.cli_util import accuracy_table, cli_entry, dumps
 from ksapr.errors import KsaprError
-from ksapr.posefile import read_poses
+from ksapr.posefile import PoseSet, read_poses, write_poses
 from ksapr.runtime.evaluate import evaluate
 
 
@@ -64,3 +67,126 @@ def eval_main(argv=None) -> int:
         print(f"not scored: {ev.missing_in_gt} predicted frame(s) without ground truth, "
               f"{ev.missing_in_pred} ground-truth frame(s) without prediction", file=sys.stderr)
     return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# ksapr-run
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def _run_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ksapr-run", description="Run the KS-APR keyframe selector over frames.")
+    p.add_argument("--db", required=True, help="database .ksdb")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--model", help="exported ONNX APR")
+    src.add_argument("--pred", help="pose file of precomputed APR predictions")
+    frames = p.add_mutually_exclusive_group(required=True)
+    frames.add_argument("--image-root", help="folder the frame names are relative to")
+    frames.add_argument("--dataset", help="dataset folder (7-Scenes, Cambridge, NeRF layout)")
+    p.add_argument("--list", help="file of frame names (one per line) to process")
+    p.add_argument("--split", default="test", choices=["train", "test", "all"], help="with --dataset")
+    p.add_argument("--mode", default="fast", choices=["paper", "fast"])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--dth", type=float)
+    p.add_argument("--gamma", type=int)
+    p.add_argument("--ratio", type=float)
+    p.add_argument("--gt", help="ground truth pose file (prints the paper table)")
+    p.add_argument("--out", help="write one JSON line per frame here")
+    p.add_argument("--kept", help="write the keyframes' predicted poses here (pose file format)")
+    p.add_argument("--allow-convention-mismatch", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _read_list(path) -> list[str]:
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as e:
+        raise KsaprError(f"{path}: cannot read frame list ({e.strerror})") from None
+    return [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+
+
+def _frames(a) -> tuple[list[tuple[str, Path]], PoseSet | None]:
+    """[(name, image path)] and the ground truth, if any."""
+    gt = read_poses(a.gt) if a.gt else None
+    if a.dataset:
+        from ksapr.datasets import load_dataset
+
+        ds = load_dataset(a.dataset, split=a.split)
+        frames = list(zip(ds.names, ds.paths))
+        gt = gt or ds.poses
+    else:
+        root = Path(a.image_root)
+        if not root.is_dir():
+            raise KsaprError(f"{root}: image root does not exist")
+        if a.pred:
+            names = read_poses(a.pred).names
+        elif a.list:
+            names = _read_list(a.list)
+        else:
+            names = sorted(p.relative_to(root).as_posix() for p in root.rglob("*")
+                           if p.suffix.lower() in IMAGE_EXTS and p.is_file())
+        frames = [(n, root / n) for n in names]
+    if a.list:
+        keep = set(_read_list(a.list))
+        frames = [f for f in frames if f[0] in keep]
+    if not frames:
+        raise KsaprError("no frames to process")
+    return frames, gt
+
+
+@cli_entry
+def run_main(argv=None) -> int:
+    from tqdm import tqdm
+
+    from ksapr.io import atomic_path
+    from ksapr.runtime.selector import KeyframeSelector, SelectorOptions
+    from ksapr.runtime.summary import summarize
+
+    a = _run_parser().parse_args(argv)
+    frames, gt = _frames(a)
+    opts = SelectorOptions(database=a.db, model=a.model, predictions=a.pred, mode=a.mode, d_th=a.dth,
+                           gamma=a.gamma, ratio=a.ratio, threads=a.threads,
+                           allow_convention_mismatch=a.allow_convention_mismatch)
+    results = []
+    interrupted = False
+    with KeyframeSelector(opts) as sel:
+        out_ctx = atomic_path(a.out) if a.out else None
+        tmp = out_ctx.__enter__() if out_ctx else None
+        fh = open(tmp, "w") if tmp else None
+        try:
+            for name, path in tqdm(frames, desc=f"ksapr-run {a.mode}", unit="frame", disable=a.quiet or a.json):
+                r = sel.process_file(path, name)
+                results.append(r)
+                if fh:
+                    fh.write(json.dumps(r.to_dict()) + "\n")
+        except KeyboardInterrupt:
+            interrupted = True  # keep what was written
+        finally:
+            if fh:
+                fh.close()
+                out_ctx.__exit__(None, None, None)
+    if a.kept:
+        kept = [r for r in results if r.keyframe]
+        write_poses(a.kept, PoseSet([r.name for r in kept], [r.t for r in kept], [r.q for r in kept], a.kept))
+    s = summarize(results, gt)
+    s["mode"], s["d_th"], s["gamma"], s["ratio"] = a.mode, sel.d_th, sel.gamma, sel.ratio
+    s["interrupted"] = interrupted
+    if a.json:
+        print(dumps(s))
+    else:
+        _print_run_summary(s)
+    return 130 if interrupted else 0
+
+
+def _print_run_summary(s: dict) -> None:
+    print(f"{s['n_frames']} frames, mode {s['mode']} (d_th {s['d_th']:g}, γ {s['gamma']}, ratio {s['ratio']:g})"
+          + (" — interrupted" if s["interrupted"] else ""))
+    if s["all"] is not None:
+        print(accuracy_table([("all frames", s["all"]), ("keyframes", s["kept"])]))
+    print(f"keyframe ratio: {s['keyframe_ratio']:.3f}   reasons: "
+          + ", ".join(f"{k} {v}" for k, v in s["reasons"].items() if v))
+    print("stage timings (ms): " + ", ".join(
+        f"{k} {v['median']:.1f}/{v['p90']:.1f}" for k, v in s["timings_ms"].items()) + "  (median/p90)")

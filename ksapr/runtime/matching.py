@@ -1,71 +1,156 @@
 """Match stage: nearest-two search + Lowe's ratio test, counted as "good matches".
 
-Two matchers with identical results on uint8-valued descriptors:
+Two matchers with identical results on SIFT's uint8-valued descriptors:
 
-* :func:`count_good_matches_bf` — OpenCV ``BFMatcher(NORM_L2).knnMatch(k=2)``, the paper's path;
-* :func:`count_good_matches_gemm` — squared distances ‖a‖² + ‖b‖² − 2a·b from one float32 matrix
-  product, then the two smallest per query row.  With descriptor values that are integers ≤ 255 and
-  128 dimensions every product and partial sum is an integer below 2²⁴, so float32 holds them
-  exactly and the distances equal BFMatcher's bit for bit (sqrt is correctly rounded in both).
+* :class:`BFMatcher` — OpenCV ``BFMatcher(NORM_L2).knnMatch(k=2)``, the paper's path;
+* :class:`GemmMatcher` — squared distances ‖a‖² + ‖b‖² − 2a·b from **one matrix product**, then the
+  two smallest per query row.  Descriptor values are integers 0–255 in 128 dimensions, so every
+  product and partial sum is an integer below 2²⁴: the distances are exact and equal BFMatcher's
+  bit for bit (the final sqrt is correctly rounded in float32 in both).  The default backend runs
+  the product as onnxruntime's integer GEMM (``MatMulInteger``, MLAS) followed by ``TopK`` in one
+  small graph; ``backend="numpy"`` uses a float32 BLAS product instead.
 
-The ratio test keeps query descriptor i when d₁ < ratio · d₂ (strict), d₁ ≤ d₂ its two nearest
-database distances; with fewer than two database descriptors nothing passes.
+The ratio test keeps query descriptor i when d₁ < ratio · d₂ (strict; d₁ ≤ d₂ its two nearest
+database distances, compared as BFMatcher's Python caller does: float32 distances promoted to
+double); with fewer than two database descriptors nothing passes.
 """
 from __future__ import annotations
+
+import threading
 
 import cv2
 import numpy as np
 
-_BF = None
+from ksapr.errors import KsaprError
 
 
-def _as_f32(d: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(d, dtype=np.float32)
+def _empty(query, train) -> bool:
+    return len(query) == 0 or len(train) < 2
 
 
-def ratio_mask_bf(query: np.ndarray, train: np.ndarray, ratio: float) -> np.ndarray:
-    """Bool mask over query descriptors that pass the ratio test (BFMatcher knnMatch k=2)."""
-    global _BF
-    out = np.zeros(len(query), dtype=bool)
-    if len(query) == 0 or len(train) < 2:
+def _ratio(best_sq, second_sq, ratio: float) -> np.ndarray:
+    b = np.sqrt(np.asarray(best_sq, dtype=np.float32)).astype(np.float64)
+    s = np.sqrt(np.asarray(second_sq, dtype=np.float32)).astype(np.float64)
+    return b < ratio * s
+
+
+class BFMatcher:
+    """OpenCV brute force, ``knnMatch(k=2)`` — the path the paper timed."""
+
+    name = "bf"
+
+    def __init__(self):
+        self._bf = cv2.BFMatcher(cv2.NORM_L2)
+
+    def mask(self, query: np.ndarray, train: np.ndarray, ratio: float) -> np.ndarray:
+        out = np.zeros(len(query), dtype=bool)
+        if _empty(query, train):
+            return out
+        q = np.ascontiguousarray(query, dtype=np.float32)
+        t = np.ascontiguousarray(train, dtype=np.float32)
+        for pair in self._bf.knnMatch(q, t, k=2):
+            if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
+                out[pair[0].queryIdx] = True
         return out
-    if _BF is None:
-        _BF = cv2.BFMatcher(cv2.NORM_L2)
-    for pair in _BF.knnMatch(_as_f32(query), _as_f32(train), k=2):
-        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            out[pair[0].queryIdx] = True
-    return out
+
+    def count(self, query, train, ratio: float) -> int:
+        return int(self.mask(query, train, ratio).sum())
 
 
-def nearest_two_sq(query: np.ndarray, train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest and second-smallest squared L2 distance from each query row to ``train`` (float32)."""
-    q = _as_f32(query)
-    t = _as_f32(train)
-    d = t.dtype.type(-2.0) * (q @ t.T)
-    d += np.einsum("ij,ij->i", t, t)[None, :]
-    j = np.argmin(d, axis=1)
-    rows = np.arange(len(q))
-    best = d[rows, j].copy()
-    d[rows, j] = np.inf
-    second = d.min(axis=1)
-    qq = np.einsum("ij,ij->i", q, q)
-    return np.maximum(best + qq, 0), np.maximum(second + qq, 0)
+def _nearest_two_graph():
+    from onnx import TensorProto as TP
+    from onnx import helper
+
+    nodes = [
+        helper.make_node("MatMulInteger", ["a", "bt"], ["ab"]),  # int32, exact
+        helper.make_node("Add", ["ab", "ab"], ["ab2"]),
+        helper.make_node("Sub", ["ab2", "bb"], ["score"]),  # 2a·b − ‖b‖² = ‖a‖² − d²
+        helper.make_node("Constant", [], ["k"], value=helper.make_tensor("kv", TP.INT64, [1], [2])),
+        helper.make_node("TopK", ["score", "k"], ["top", "idx"], axis=1, largest=1, sorted=1),
+    ]
+    g = helper.make_graph(
+        nodes, "ksapr_nearest_two",
+        [helper.make_tensor_value_info("a", TP.UINT8, ["N", "D"]),
+         helper.make_tensor_value_info("bt", TP.UINT8, ["D", "M"]),
+         helper.make_tensor_value_info("bb", TP.INT32, [1, "M"])],
+        [helper.make_tensor_value_info("top", TP.INT32, ["N", 2]),
+         helper.make_tensor_value_info("idx", TP.INT64, ["N", 2])],
+    )
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)]).SerializeToString()
 
 
-def ratio_mask_gemm(query: np.ndarray, train: np.ndarray, ratio: float) -> np.ndarray:
-    if len(query) == 0 or len(train) < 2:
-        return np.zeros(len(query), dtype=bool)
-    b2, s2 = nearest_two_sq(query, train)
-    # Compare as BFMatcher's Python caller does: float32 distances, promoted to double.
-    return np.sqrt(b2).astype(np.float64) < ratio * np.sqrt(s2).astype(np.float64)
+class GemmMatcher:
+    """Nearest-two search by one matrix product (see module docstring)."""
+
+    name = "gemm"
+
+    def __init__(self, threads: int | None = None, backend: str = "ort"):
+        if backend not in ("ort", "numpy"):
+            raise KsaprError(f"GEMM matcher backend must be 'ort' or 'numpy', got {backend!r}")
+        self.backend = backend
+        self.threads = threads
+        self._sess = None
+        self._lock = threading.Lock()
+
+    def _session(self):
+        if self._sess is None:
+            import onnxruntime as ort
+
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = self.threads or 0
+            so.inter_op_num_threads = 1
+            so.log_severity_level = 3
+            self._sess = ort.InferenceSession(_nearest_two_graph(), so, providers=["CPUExecutionProvider"])
+        return self._sess
+
+    def nearest_two_sq(self, query: np.ndarray, train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact smallest and second-smallest squared L2 distances (int64) of each query row."""
+        a = np.ascontiguousarray(query, dtype=np.uint8)
+        b = np.ascontiguousarray(train, dtype=np.uint8)
+        aa = np.einsum("ij,ij->i", a.astype(np.int32), a.astype(np.int32)).astype(np.int64)
+        bb = np.einsum("ij,ij->i", b.astype(np.int32), b.astype(np.int32))
+        if self.backend == "ort":
+            with self._lock:
+                top, _ = self._session().run(None, {"a": a, "bt": np.ascontiguousarray(b.T), "bb": bb[None, :]})
+            return aa - top[:, 0], aa - top[:, 1]
+        d = (np.float32(-2.0) * (a.astype(np.float32) @ b.astype(np.float32).T)) + bb.astype(np.float32)[None]
+        j = np.argmin(d, axis=1)
+        rows = np.arange(len(a))
+        best = d[rows, j].copy()
+        d[rows, j] = np.inf
+        return aa + best.astype(np.int64), aa + d.min(axis=1).astype(np.int64)
+
+    def mask(self, query: np.ndarray, train: np.ndarray, ratio: float) -> np.ndarray:
+        if _empty(query, train):
+            return np.zeros(len(query), dtype=bool)
+        _check_uint8_range(query, train)
+        b2, s2 = self.nearest_two_sq(query, train)
+        return _ratio(b2, s2, ratio)
+
+    def count(self, query, train, ratio: float) -> int:
+        return int(self.mask(query, train, ratio).sum())
 
 
-def count_good_matches_bf(query, train, ratio: float) -> int:
-    return int(ratio_mask_bf(query, train, ratio).sum())
+def _check_uint8_range(*arrays):
+    for a in arrays:
+        if a.dtype != np.uint8:
+            if a.size and (a.min() < 0 or a.max() > 255 or not np.array_equal(np.rint(a), a)):
+                raise KsaprError("the GEMM matcher needs integer descriptors in 0..255 (SIFT); use the BF matcher")
+
+
+_DEFAULT_GEMM = None
 
 
 def count_good_matches_gemm(query, train, ratio: float) -> int:
-    return int(ratio_mask_gemm(query, train, ratio).sum())
+    global _DEFAULT_GEMM
+    if _DEFAULT_GEMM is None:
+        _DEFAULT_GEMM = GemmMatcher()
+    return _DEFAULT_GEMM.count(query, train, ratio)
 
 
-MATCHERS = {"bf": count_good_matches_bf, "gemm": count_good_matches_gemm}
+def make_matcher(name: str, threads: int | None = None):
+    if name == "bf":
+        return BFMatcher()
+    if name == "gemm":
+        return GemmMatcher(threads)
+    raise KsaprError(f"unknown matcher {name!r}; choose bf or gemm")

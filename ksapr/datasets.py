@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ksapr.errors import DatasetError, PoseError
-from ksapr.pose import matrix_to_pose, normalize_quat, quat_conjugate
+from ksapr.pose import matrix_to_pose, quat_conjugate
 from ksapr.posefile import PoseSet, parse_pose_lines, read_poses
 
 LAYOUTS = ("7scenes", "cambridge", "nerf", "posefile")

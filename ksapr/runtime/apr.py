@@ -1,0 +1,154 @@
+"""APR sources for the runtime: an exported ONNX model, or a pose file of precomputed predictions.
+
+The canonical ONNX interface (written by ``ksapr-export model``):
+
+* input ``image``: float32 ``[N, 3, H, W]``, **RGB in [0, 1]** at the model's input size; the
+  network's own normalisation is inside the graph;
+* output ``pose``: float32 ``[N, 7]`` = x, y, z, qw, qx, qy, qz, camera-to-world, unit quaternion;
+* ``metadata_props`` (keys in :data:`META_KEYS`) say how to resize / crop, and the pose frame and
+  camera axes the model predicts in.  The runtime reads them; it never guesses.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ksapr.errors import KsaprError, ModelExportError
+from ksapr.posefile import PoseSet, read_poses
+
+META_PREFIX = "ksapr."
+META_KEYS = ("architecture", "input_size", "preprocess", "mean", "std", "color_order", "pose_frame",
+             "camera_axes", "quat_convention", "version", "checkpoint_sha256", "output")
+PREPROCESS_RULES = ("resize_short_center_crop", "resize")
+
+
+@dataclass(frozen=True)
+class PreprocessRule:
+    """How a camera image becomes the model input (before the in-graph normalisation).
+
+    ``resize_short_center_crop``: scale so the short side is ``short_side`` (aspect kept), then
+    centre-crop ``size`` (torchvision ``Resize(s) + CenterCrop(c)``; here INTER_AREA when shrinking,
+    INTER_LINEAR when enlarging, which approximates PIL's antialiased bilinear).
+    ``resize``: resize to ``size`` exactly (aspect not kept; DFNet's ``cv2.resize(..., INTER_AREA)``).
+    """
+
+    rule: str
+    size: tuple[int, int]  # (H, W) of the model input
+    short_side: int = 0
+
+    def __post_init__(self):
+        if self.rule not in PREPROCESS_RULES:
+            raise ModelExportError(f"unknown preprocessing rule {self.rule!r}; known: {', '.join(PREPROCESS_RULES)}")
+        if self.rule == "resize_short_center_crop" and self.short_side < max(self.size):
+            raise ModelExportError(f"short_side {self.short_side} is smaller than the crop {self.size}")
+
+    def to_json(self) -> str:
+        d = {"rule": self.rule, "size": list(self.size)}
+        if self.rule == "resize_short_center_crop":
+            d["short_side"] = self.short_side
+        return json.dumps(d)
+
+    @classmethod
+    def from_json(cls, s: str) -> "PreprocessRule":
+        try:
+            d = json.loads(s)
+            return cls(d["rule"], tuple(int(v) for v in d["size"]), int(d.get("short_side", 0)))
+        except (ValueError, KeyError, TypeError) as e:
+            raise ModelExportError(f"model metadata 'ksapr.preprocess' is malformed: {s!r} ({e})") from None
+
+    def apply(self, bgr: np.ndarray) -> np.ndarray:
+        """uint8 BGR (or gray) image → float32 ``[1, 3, H, W]`` RGB in [0, 1]."""
+        if bgr.ndim == 2:
+            bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+        elif bgr.shape[2] == 4:
+            bgr = cv2.cvtColor(bgr, cv2.COLOR_BGRA2BGR)
+        h, w = bgr.shape[:2]
+        th, tw = self.size
+        if self.rule == "resize":
+            interp = cv2.INTER_AREA if (tw < w and th < h) else cv2.INTER_LINEAR
+            img = cv2.resize(bgr, (tw, th), interpolation=interp)
+        else:
+            s = self.short_side / min(h, w)
+            nw, nh = max(tw, round(w * s)), max(th, round(h * s))
+            interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+            img = cv2.resize(bgr, (nw, nh), interpolation=interp)
+            y0, x0 = int(round((nh - th) / 2.0)), int(round((nw - tw) / 2.0))
+            img = img[y0:y0 + th, x0:x0 + tw]
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return np.ascontiguousarray(rgb.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)
+
+
+@dataclass
+class ModelInfo:
+    architecture: str
+    preprocess: PreprocessRule
+    pose_frame: str
+    camera_axes: str
+    input_name: str
+    output_name: str
+    metadata: dict = field(default_factory=dict)
+
+
+def read_model_info(session, path) -> ModelInfo:
+    meta = dict(session.get_modelmeta().custom_metadata_map)
+    m = {k[len(META_PREFIX):]: v for k, v in meta.items() if k.startswith(META_PREFIX)}
+    if "preprocess" not in m:
+        raise ModelExportError(
+            f"{path}: no 'ksapr.preprocess' metadata; export the model with ksapr-export model "
+            "(the runtime does not guess resize/crop rules)")
+    ins = session.get_inputs()
+    outs = [o.name for o in session.get_outputs()]
+    if len(ins) != 1:
+        raise ModelExportError(f"{path}: expected one input, found {[i.name for i in ins]}")
+    if "pose" not in outs:
+        raise ModelExportError(f"{path}: no output named 'pose' (outputs: {outs})")
+    return ModelInfo(m.get("architecture", "unknown"), PreprocessRule.from_json(m["preprocess"]),
+                     m.get("pose_frame", ""), m.get("camera_axes", ""), ins[0].name, "pose", m)
+
+
+class OnnxApr:
+    """An exported APR run by onnxruntime (CPU)."""
+
+    def __init__(self, path: str | os.PathLike, threads: int | None = None):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ModelExportError(f"{self.path}: no such model file")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads or 0
+        so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise ModelExportError(f"{self.path}: onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
+        self.info = read_model_info(self.session, self.path)
+
+    def preprocess(self, bgr: np.ndarray) -> np.ndarray:
+        return self.info.preprocess.apply(bgr)
+
+    def infer(self, tensor: np.ndarray) -> np.ndarray:
+        """``[N,3,H,W]`` → ``[N,7]`` raw pose output."""
+        return self.session.run([self.info.output_name], {self.info.input_name: tensor})[0]
+
+
+class PoseFileApr:
+    """Replays precomputed predictions (``image_name x y z qw qx qy qz``), as the paper's own code did."""
+
+    def __init__(self, poses: PoseSet | str | os.PathLike):
+        self.poses = poses if isinstance(poses, PoseSet) else read_poses(poses)
+        self._idx = self.poses.index()
+        self.info = None
+
+    def predict(self, name: str) -> np.ndarray:
+        i = self._idx.get(name)
+        if i is None:
+            raise KsaprError(f"no prediction for frame {name!r} in {self.poses.source}")
+        return np.concatenate([self.poses.t[i], self.poses.q[i]])

@@ -1,0 +1,196 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from ksapr.errors import ConventionMismatchError, KsaprError
+from ksapr.datasets import load_dataset
+from ksapr.export.dbpack import PackOptions, pack_dataset
+from ksapr.pose import Pose, pose_to_matrix
+from ksapr.posefile import PoseSet, read_poses, write_poses
+from ksapr.runtime.cli import run_main
+from ksapr.runtime.database import open_database
+from ksapr.runtime.features import FeatureExtractor
+from ksapr.runtime.matching import BFMatcher, GemmMatcher
+from ksapr.runtime.selector import KeyframeSelector, SelectorOptions, STAGES
+from ksapr.runtime.tracking import Tracker, bridge
+
+from synth import make_7scenes, make_pose_onnx
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = make_7scenes(tmp_path_factory.mktemp("ds") / "office", seqs=(1, 2, 3), train=(1, 2), n=8)
+    db = tmp_path_factory.mktemp("db") / "office.ksdb"
+    pack_dataset(load_dataset(root), db, PackOptions(d_th=0.3, gamma=30, progress=False))
+    test = load_dataset(root, split="test")
+    tmp = tmp_path_factory.mktemp("p")
+    gt = tmp / "gt.txt"
+    write_poses(gt, test.poses)
+    rng = np.random.default_rng(0)
+    far = test.poses.t + rng.normal(size=test.poses.t.shape) * 0.05
+    far[::2] += 5.0  # half the frames are wildly wrong: no candidate
+    pred = tmp / "pred.txt"
+    write_poses(pred, PoseSet(test.names, far, test.poses.q))
+    return root, db, gt, pred, test
+
+
+def run_frames(db, pred, root, mode, names):
+    with KeyframeSelector(SelectorOptions(db, predictions=pred, mode=mode)) as s:
+        return [s.process_file(root / n, n) for n in names]
+
+
+def test_modes_agree(scene):
+    root, db, gt, _, test = scene
+    res = {m: run_frames(db, gt, root, m, test.names) for m in ("paper", "fast")}
+    a, b = res["paper"], res["fast"]
+    assert [r.keyframe for r in a] == [r.keyframe for r in b]
+    assert [r.matches for r in a] == [r.matches for r in b]
+    assert [r.db_index for r in a] == [r.db_index for r in b]
+    assert sum(r.keyframe for r in a) >= len(a) // 2  # ground-truth poses verify
+    r = a[0]
+    assert set(r.timings) >= {"decode", "apr", "retrieve", "query_features", "db_features", "match", "total"}
+    assert set(r.timings) <= set(STAGES)
+
+
+def test_wrong_poses_rejected(scene):
+    root, db, _, pred, test = scene
+    res = run_frames(db, pred, root, "fast", test.names)
+    assert all(r.reason == "no_candidate" for r in res[::2])
+    assert all(r.matches is None and "query_features" not in r.timings for r in res[::2])
+
+
+def test_bad_frames_do_not_stop_the_loop(scene, tmp_path):
+    root, db, gt, _, test = scene
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"garbage")
+    with KeyframeSelector(SelectorOptions(db, predictions=gt, mode="fast")) as s:
+        r1 = s.process_file(tmp_path / "missing.png", test.names[0])
+        r2 = s.process_file(bad, test.names[1])
+        r3 = s.process(np.zeros((0, 0), np.uint8), test.names[2])
+        r4 = s.process(np.zeros((50, 50), np.uint8), "not-in-pred-file")
+        r5 = s.process_file(root / test.names[3], test.names[3])
+    assert [r.reason for r in (r1, r2, r3)] == ["bad_image"] * 3
+    assert r4.reason == "bad_image" and "no prediction" in r4.error
+    assert r5.reason in ("keyframe", "few_matches")
+
+
+def test_onnx_source_invalid_pose_and_conventions(scene, tmp_path):
+    root, db, _, _, test = scene
+    with open_database(db) as d:
+        p = np.concatenate([d.positions[3], d.rotations[3]])
+        frame, axes = d.metadata["pose_frame"], d.metadata["camera_axes"]
+    good = make_pose_onnx(tmp_path / "g.onnx", p, pose_frame=frame, camera_axes=axes)
+    nan = make_pose_onnx(tmp_path / "n.onnx", p, nan=True)
+    img = cv2.imread(str(root / test.names[0]))
+    for mode in ("paper", "fast"):
+        with KeyframeSelector(SelectorOptions(db, model=good, mode=mode)) as s:
+            r = s.process(img, "x")
+            assert r.db_index == 3 and "apr_preprocess" in r.timings and r.matches is not None
+        with KeyframeSelector(SelectorOptions(db, model=nan, mode=mode)) as s:
+            assert s.process(img, "x").reason == "invalid_pose"
+    other = make_pose_onnx(tmp_path / "o.onnx", p, pose_frame=frame, camera_axes="opengl" if axes == "opencv" else "opencv")
+    with pytest.raises(ConventionMismatchError, match="camera axes"):
+        KeyframeSelector(SelectorOptions(db, model=other))
+    KeyframeSelector(SelectorOptions(db, model=other, allow_convention_mismatch=True)).close()
+    with pytest.raises(KsaprError, match="exactly one"):
+        SelectorOptions(db)
+
+
+def test_gemm_equals_bf_on_random_and_real(scene):
+    root, db, *_ = scene
+    rng = np.random.default_rng(0)
+    bf, g, gn = BFMatcher(), GemmMatcher(2), GemmMatcher(2, "numpy")
+    a = rng.integers(0, 160, (700, 128)).astype(np.uint8)
+    b = rng.integers(0, 160, (650, 128)).astype(np.uint8)
+    b[:200] = np.clip(a[:200].astype(int) + rng.integers(-4, 5, (200, 128)), 0, 255)
+    pairs = [(a, b), (a[:1], b), (a, b[:2]), (a[:0], b), (a, b[:1])]
+    with open_database(db) as d:
+        ex = FeatureExtractor()
+        real = [d.features(i)[1] for i in range(6)] + [ex(cv2.imread(str(root / "seq-03/frame-000002.color.png")))[1]]
+        pairs += [(real[i], real[j]) for i in range(len(real)) for j in range(len(real)) if i != j]
+    for x, y in pairs:
+        for ratio in (0.5, 0.7, 0.9):
+            m = bf.mask(x, y, ratio)
+            assert np.array_equal(m, g.mask(x, y, ratio)) and np.array_equal(m, gn.mask(x, y, ratio))
+
+
+def test_ksapr_run_cli(scene, tmp_path, capsys):
+    root, db, gt, pred, test = scene
+    out, kept = tmp_path / "r.jsonl", tmp_path / "kept.txt"
+    rc = run_main(["--db", str(db), "--pred", str(pred), "--image-root", str(root), "--gt", str(gt),
+                   "--out", str(out), "--kept", str(kept), "--json", "--mode", "paper"])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)
+    assert set(s) >= {"all", "kept", "keyframe_ratio", "timings_ms"}
+    assert s["reasons"]["no_candidate"] == 4 and s["all"]["n"] == 8
+    assert set(s["timings_ms"]["total"]) >= {"median", "p90"}
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert len(lines) == 8 and {x["reason"] for x in lines} <= {"keyframe", "few_matches", "no_candidate"}
+    k = read_poses(kept)
+    assert k.names == [x["name"] for x in lines if x["keyframe"]]
+    assert s["kept"]["median_t"] < s["all"]["median_t"]
+    rc = run_main(["--db", str(db), "--pred", str(gt), "--dataset", str(root), "--split", "test", "--json"])
+    assert rc == 0 and json.loads(capsys.readouterr().out)["all"]["n"] == 8
+    assert run_main(["--db", str(db), "--pred", str(gt), "--image-root", str(tmp_path / "nope")]) == 2
+
+
+def test_tracking_bridges_with_bounded_drift():
+    rng = np.random.default_rng(0)
+    n, every = 200, 25
+    true = []
+    for k in range(n):
+        yaw = 0.02 * k
+        q = np.array([np.cos(yaw / 2), 0, np.sin(yaw / 2), 0])
+        true.append(pose_to_matrix([np.cos(0.03 * k) * 3, 0.1 * k % 1, np.sin(0.03 * k) * 3], q))
+    # VIO: starts in its own frame, accumulates drift per step.
+    world_T_vio0 = Pose(np.array([1.0, 2, 3]), np.array([np.cos(0.4), 0, 0, np.sin(0.4)])).matrix()
+    vio = [np.linalg.inv(world_T_vio0) @ true[0]]
+    for k in range(1, n):
+        step = np.linalg.inv(true[k - 1]) @ true[k]
+        dq = np.array([1, *(rng.normal(size=3) * 2e-4)])
+        noise = pose_to_matrix(rng.normal(size=3) * 2e-3, dq / np.linalg.norm(dq))
+        vio.append(vio[-1] @ step @ noise)
+    keyframes = {k: true[k] for k in range(5, n, every)}
+    world = bridge(vio, keyframes)
+    assert all(w is None for w in world[:5])
+    errs = np.array([np.linalg.norm(world[k][:3, 3] - true[k][:3, 3]) for k in range(5, n)])
+    errs_vio = np.array([np.linalg.norm((world_T_vio0 @ vio[k])[:3, 3] - true[k][:3, 3]) for k in range(5, n)])
+    assert errs.max() < 0.5 * errs_vio.max()  # VIO alone drifts; re-anchoring bounds it
+    # The error depends on the drift since the last keyframe: small right after one, larger later.
+    off = np.array([(k - 5) % every for k in range(5, n)])
+    assert errs[(off >= 1) & (off <= 5)].mean() < errs[off >= 20].mean()
+    back = bridge(vio, keyframes, before_first="backfill")
+    assert back[0] is not None and np.allclose(back[10], world[10])
+    tr = Tracker()
+    online = [tr.update(vio[k], keyframes.get(k)) for k in range(n)]
+    assert all((a is None and b is None) or np.allclose(a, b) for a, b in zip(online, world))
+    with pytest.raises(KsaprError):
+        bridge(vio, {n + 3: true[0]})
+
+
+def test_fox_photos(shared_data, tmp_path, capsys):
+    """Real photos: database of frames whose index is not a multiple of 5, the others as queries."""
+    ds = load_dataset(shared_data / "fox")
+    idx = np.arange(len(ds))
+    q = idx % 5 == 0
+    train, query = ds.poses.subset(idx[~q]), ds.poses.subset(idx[q])
+    write_poses(tmp_path / "train.txt", train)
+    write_poses(tmp_path / "gt.txt", query)
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(len(query), 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    write_poses(tmp_path / "disp.txt", PoseSet(query.names, query.t + 2.0 * v, query.q))
+    from ksapr.export.cli import main as export_main
+    assert export_main(["db", str(shared_data / "fox"), "--layout", "posefile", "--poses", str(tmp_path / "train.txt"),
+                        "--out", str(tmp_path / "fox.ksdb"), "--dth", "1.0", "--gamma", "30", "--quiet"]) == 0
+    capsys.readouterr()
+    ratios = {}
+    for mode in ("paper", "fast"):
+        for case in ("gt", "disp"):
+            assert run_main(["--db", str(tmp_path / "fox.ksdb"), "--pred", str(tmp_path / f"{case}.txt"),
+                             "--image-root", str(shared_data / "fox"), "--mode", mode, "--json"]) == 0
+            ratios[mode, case] = json.loads(capsys.readouterr().out)["keyframe_ratio"]
+    assert ratios["paper", "gt"] == ratios["fast", "gt"] == 1.0
+    assert ratios["paper", "disp"] == ratios["fast", "disp"] < 0.5
