@@ -36,6 +36,13 @@ SPLITS = ("train", "test", "all")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
+#: The pose frame each reader records (models exported for that dataset default to the same text).
+NATIVE_FRAMES = {
+    "7scenes": "7scenes-native (KinectFusion world)",
+    "cambridge": "cambridge-native (VisualSFM reconstruction)",
+}
+
+
 @dataclass(frozen=True)
 class KsDefaults:
     """Per-layout KS-APR defaults (``d_th`` in scene units)."""
@@ -132,7 +139,7 @@ def _read_7scenes(root: Path, split: str, strict: bool):
             paths.append(img)
             mats.append(m)
     t, q = matrix_to_pose(np.array(mats).reshape(-1, 4, 4)) if mats else (np.zeros((0, 3)), np.zeros((0, 4)))
-    return names, paths, PoseSet(names, t, q, str(root)), "7scenes-native (KinectFusion world)", "opencv", \
+    return names, paths, PoseSet(names, t, q, str(root)), NATIVE_FRAMES["7scenes"], "opencv", \
         "from frame-*.pose.txt (4x4 camera-to-world)", missing
 
 
@@ -152,7 +159,7 @@ def _read_cambridge(root: Path, split: str, strict: bool):
     paths = [root / n for n in names]
     keep, missing = _existing(names, paths, strict, root)
     return ([names[i] for i in keep], [paths[i] for i in keep], PoseSet([names[i] for i in keep], t[keep], q[keep], str(root)),
-            "cambridge-native (VisualSFM reconstruction)", "opencv",
+            NATIVE_FRAMES["cambridge"], "opencv",
             "dataset_*.txt stores camera centre + world-to-camera quaternion; stored conjugated (camera-to-world)",
             missing)
 

@@ -1,4 +1,4 @@
-"""``ksapr-export``: ``db`` (dataset → .ksdb), ``inspect`` (check a .ksdb)."""
+"""``ksapr-export``: ``model`` (checkpoint → ONNX), ``db`` (dataset → .ksdb), ``inspect`` (check a .ksdb)."""
 from __future__ import annotations
 
 import argparse
@@ -34,6 +34,55 @@ def _add_db(sub):
     p.add_argument("--allow-missing", action="store_true", help="with --poses: drop images without a pose")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_model(sub):
+    p = sub.add_parser("model", help="export an APR checkpoint to canonical ONNX (+ checks and variants)")
+    p.add_argument("arch", help="posenet-resnet34 | dfnet | ms-transformer | my.module:factory")
+    p.add_argument("--weights", required=True, help="checkpoint (.pth/.pt) or 'random' (seeded, untrained)")
+    p.add_argument("--out", required=True, help="output .onnx (variants are written beside it)")
+    p.add_argument("--dataset", default="7scenes", choices=["7scenes", "cambridge"])
+    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"))
+    p.add_argument("--opset", type=int, default=15)
+    p.add_argument("--quat-convention", choices=["c2w", "w2c"],
+                   help="what the network predicts (default: w2c for PoseNet/MS-T on Cambridge, else c2w)")
+    p.add_argument("--frame-stats", help="DFNet: pose_avg_stats.txt, to output dataset poses")
+    p.add_argument("--scene-index", type=int, help="MS-Transformer: fixed scene (default: argmax)")
+    p.add_argument("--output", choices=["xyzq", "matrix3x4", "position+rotation"], help="custom models")
+    p.add_argument("--preprocess", default="resize", choices=["resize", "resize_short_center_crop"],
+                   help="custom models: resize rule recorded in the metadata")
+    p.add_argument("--pose-frame", help="override the recorded pose frame")
+    p.add_argument("--camera-axes", choices=["opencv", "opengl"], help="override the recorded camera axes")
+    p.add_argument("--quantize", choices=["int8"])
+    p.add_argument("--fp16", action="store_true")
+    p.add_argument("--ort", action="store_true", help="also write the ORT-format model and check mobile usability")
+    p.add_argument("--calibration-images", help="folder of images for static int8 calibration")
+    p.add_argument("--parity-images", help="folder of images for the onnxruntime-vs-torch check")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+
+
+def run_model(a) -> int:
+    from ksapr.export.onnx_export import ExportOptions, export_model, image_files
+
+    o = ExportOptions(
+        arch=a.arch, weights=a.weights, out=a.out, dataset=a.dataset,
+        input_size=tuple(a.input_size) if a.input_size else None, opset=a.opset,
+        quat_convention=a.quat_convention, frame_stats=a.frame_stats, scene_index=a.scene_index,
+        quantize=a.quantize, fp16=a.fp16, ort=a.ort, output=a.output, preprocess_rule=a.preprocess,
+        pose_frame=a.pose_frame, camera_axes=a.camera_axes, parity_images=image_files(a.parity_images)[:8],
+        calibration_images=image_files(a.calibration_images)[:32], threads=a.threads, seed=a.seed)
+    rep = export_model(o, progress=(lambda s: None) if a.json else (lambda s: print(s, file=sys.stderr)))
+    if a.json:
+        print(dumps(rep.to_dict()))
+        return 0
+    print(rep.table())
+    if not rep.lint["ok"]:
+        print("WARNING: the fp32 model fails the Unity Sentis lint: " + "; ".join(rep.lint["problems"]), file=sys.stderr)
+    if rep.mobile_usability:
+        print(f"mobile usability: {rep.mobile_usability}")
+    return 0
 
 
 def _add_inspect(sub):
@@ -125,6 +174,7 @@ def run_inspect(a) -> int:
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="ksapr-export", description="Export APR models and databases for KS-APR.")
     sub = ap.add_subparsers(dest="cmd", required=True)
+    _add_model(sub)
     _add_db(sub)
     _add_inspect(sub)
     return ap
@@ -133,7 +183,7 @@ def parser() -> argparse.ArgumentParser:
 @cli_entry
 def main(argv=None) -> int:
     a = parser().parse_args(argv)
-    return {"db": run_db, "inspect": run_inspect}[a.cmd](a)
+    return {"model": run_model, "db": run_db, "inspect": run_inspect}[a.cmd](a)
 
 
 if __name__ == "__main__":
