@@ -117,6 +117,7 @@ class VariantRow:
     parity_t: float | None  # max abs position error vs torch fp32 (fp32) or vs ONNX fp32 (variants)
     parity_r_deg: float | None
     latency_ms: float | None
+    fp32_ms_same_run: float | None  # fp32 latency timed interleaved with this variant
     lint_ok: bool | None  # None: not an ONNX graph (ORT format)
     note: str = ""
 
@@ -137,7 +138,8 @@ class ExportReport:
         fp32 = self.rows[0].latency_ms
         d["ort_over_torch"] = (fp32 / self.torch_latency_ms) if fp32 and self.torch_latency_ms else None
         for r in d["rows"]:
-            r["over_fp32"] = (r["latency_ms"] / fp32) if r["latency_ms"] and fp32 else None
+            ref = r["fp32_ms_same_run"] or fp32
+            r["over_fp32"] = (r["latency_ms"] / ref) if r["latency_ms"] and ref else None
         return d
 
     def table(self) -> str:
@@ -151,7 +153,10 @@ class ExportReport:
                          f"{pt:>10}{pr:>9}{lat:>12}{'-' if r.lint_ok is None else 'ok' if r.lint_ok else 'NO':>8}" + (f"  {r.note}" if r.note else ""))
         if self.torch_latency_ms:
             lines.append(f"torch eager: {self.torch_latency_ms:.1f} ms → ORT fp32 ÷ torch = "
-                         f"{self.rows[0].latency_ms / self.torch_latency_ms:.2f}")
+                         f"{self.rows[0].latency_ms / self.torch_latency_ms:.2f} (timed interleaved)")
+        for r in self.rows[1:]:
+            if r.latency_ms and r.fp32_ms_same_run:
+                lines.append(f"{r.variant} ÷ fp32 latency = {r.latency_ms / r.fp32_ms_same_run:.2f} (timed interleaved)")
         return "\n".join(lines)
 
 
@@ -249,15 +254,18 @@ def _session(path: str, threads: int):
     return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
 
 
-def _median_ms(fn, runs: int) -> float:
-    fn()
-    fn()
-    ts = []
+def interleaved_ms(fns: dict, runs: int) -> dict:
+    """Median ms of each callable, timed A B A B … so machine drift hits all of them alike."""
+    for f in fns.values():
+        f()
+        f()
+    ts: dict = {k: [] for k in fns}
     for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(1e3 * (time.perf_counter() - t0))
-    return float(np.median(ts))
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            ts[k].append(1e3 * (time.perf_counter() - t0))
+    return {k: float(np.median(v)) for k, v in ts.items()}
 
 
 def _deviation(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -393,12 +401,13 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
             raise ModelExportError(f"onnxruntime disagrees with torch: position {dt:.3g} (allowed "
                                    f"{PARITY_POS_REL * scale:.3g}), rotation {dr:.3g}° (allowed {PARITY_ROT_DEG}°)")
         one = x[:1]
-        lat = _median_ms(lambda: sess.run(["pose"], {"image": one}), o.latency_runs)
         torch.set_num_threads(o.threads)
         with torch.no_grad():
             t_one = torch.from_numpy(one)
-            tlat = _median_ms(lambda: model(t_one), max(5, o.latency_runs // 2))
-        rows = [VariantRow("fp32", str(out), os.path.getsize(fp32), lint.opset, _n_ops(m), dt, dr, lat, lint.ok,
+            ms = interleaved_ms({"ort": lambda: sess.run(["pose"], {"image": one}), "torch": lambda: model(t_one)},
+                                o.latency_runs)
+        lat, tlat = ms["ort"], ms["torch"]
+        rows = [VariantRow("fp32", str(out), os.path.getsize(fp32), lint.opset, _n_ops(m), dt, dr, lat, lat, lint.ok,
                            "" if lint.ok else "; ".join(lint.problems))]
         files = {fp32: out}
         if o.quantize:
@@ -407,7 +416,7 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
             calib = _read_images(o.calibration_images, 32) if o.calibration_images else None
             q = os.path.join(tmp, out.stem + ".int8.onnx")
             note = _quantize_int8(fp32, q, rule, calib, tmp)
-            rows.append(_variant_row("int8", q, out.with_name(out.stem + ".int8.onnx"), x, got, o, note))
+            rows.append(_variant_row("int8", q, out.with_name(out.stem + ".int8.onnx"), x, got, o, note, sess))
             files[q] = out.with_name(out.stem + ".int8.onnx")
         if o.fp16:
             from onnxruntime.transformers.float16 import convert_float_to_float16
@@ -415,12 +424,12 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
             h = os.path.join(tmp, out.stem + ".fp16.onnx")
             onnx.save(convert_float_to_float16(onnx.load(fp32), keep_io_types=True), h)
             rows.append(_variant_row("fp16", h, out.with_name(out.stem + ".fp16.onnx"), x, got, o,
-                                     "CPU has few fp16 kernels; meant for GPU/NPU"))
+                                     "CPU has few fp16 kernels; meant for GPU/NPU", sess))
             files[h] = out.with_name(out.stem + ".fp16.onnx")
         usability = None
         if o.ort:
             ort_path, usability = _to_ort_format(fp32, tmp)
-            r = _variant_row("ort", ort_path, out.with_suffix(".ort"), x, got, o, "ORT format (onnxruntime-mobile)")
+            r = _variant_row("ort", ort_path, out.with_suffix(".ort"), x, got, o, "ORT format (onnxruntime-mobile)", sess)
             r.opset, r.n_ops = lint.opset, rows[0].n_ops
             rows.append(r)
             files[ort_path] = out.with_suffix(".ort")
@@ -430,18 +439,21 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
     return ExportReport(o.arch, o.dataset, size, rows, tlat, lint.to_dict(), meta, usability)
 
 
-def _variant_row(name, path, final, x, ref, o, note) -> VariantRow:
+def _variant_row(name, path, final, x, ref, o, note, fp32_sess) -> VariantRow:
     import onnx
 
     sess = _session(path, o.threads)
     got = sess.run(["pose"], {"image": x})[0]
     dt, dr = _deviation(got, ref)
-    lat = _median_ms(lambda: sess.run(["pose"], {"image": x[:1]}), o.latency_runs)
+    one = x[:1]
+    ms = interleaved_ms({"v": lambda: sess.run(["pose"], {"image": one}),
+                         "fp32": lambda: fp32_sess.run(["pose"], {"image": one})}, o.latency_runs)
+    lat = ms["v"]
     if path.endswith(".ort"):
-        return VariantRow(name, str(final), os.path.getsize(path), 0, 0, dt, dr, lat, None, note)
+        return VariantRow(name, str(final), os.path.getsize(path), 0, 0, dt, dr, lat, ms["fp32"], None, note)
     m = onnx.load(path)
     lint = lint_model(m)
-    return VariantRow(name, str(final), os.path.getsize(path), lint.opset, _n_ops(m), dt, dr, lat, lint.ok,
+    return VariantRow(name, str(final), os.path.getsize(path), lint.opset, _n_ops(m), dt, dr, lat, ms["fp32"], lint.ok,
                       note + ("" if lint.ok else ("; " if note else "") + "not for Sentis: " + "; ".join(lint.problems)))
 
 
