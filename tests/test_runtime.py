@@ -94,7 +94,7 @@ def test_onnx_source_invalid_pose_and_conventions(scene, tmp_path):
     with pytest.raises(ConventionMismatchError, match="camera axes"):
         KeyframeSelector(SelectorOptions(db, model=other))
     KeyframeSelector(SelectorOptions(db, model=other, allow_convention_mismatch=True)).close()
-    with pytest.raises(KsaprError, match="exactly one"):
+    with pytest.raises(KsaprError, match="APR source"):
         SelectorOptions(db)
 
 

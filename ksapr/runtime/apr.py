@@ -61,6 +61,12 @@ class PreprocessRule:
         except (ValueError, KeyError, TypeError) as e:
             raise ModelExportError(f"model metadata 'ksapr.preprocess' is malformed: {s!r} ({e})") from None
 
+    def needed_source_size(self) -> tuple[int, int]:
+        """(short, long) side a source image needs so this rule only ever shrinks it."""
+        if self.rule == "resize":
+            return min(self.size), max(self.size)
+        return self.short_side, max(self.size)
+
     def apply(self, bgr: np.ndarray) -> np.ndarray:
         """uint8 BGR (or gray) image → float32 ``[1, 3, H, W]`` RGB in [0, 1]."""
         if bgr.ndim == 2:
@@ -81,6 +87,52 @@ class PreprocessRule:
             img = img[y0:y0 + th, x0:x0 + tw]
         rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         return np.ascontiguousarray(rgb.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)
+
+
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+
+
+def jpeg_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header, or None if the file is not a (readable) JPEG."""
+    try:
+        with open(path, "rb") as f:
+            b = f.read(1 << 18)
+    except OSError:
+        return None
+    if b[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 9 < len(b):
+        if b[i] != 0xFF:
+            return None
+        marker = b[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _SOF:
+            return int.from_bytes(b[i + 7:i + 9], "big"), int.from_bytes(b[i + 5:i + 7], "big")
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
+    return None
+
+
+def decode_for(path: str | os.PathLike, rule: PreprocessRule) -> np.ndarray | None:
+    """Decode an image file for the APR: a JPEG is decoded at the smallest DCT scale (1/2, 1/4,
+    1/8; libjpeg's scaled decoding) that still covers what ``rule`` needs, so a 1080×1920 photo
+    for a 224×224 model costs a quarter of a full decode.  Other formats decode in full."""
+    flag = cv2.IMREAD_COLOR
+    wh = jpeg_size(path)
+    if wh is not None:
+        short, long_ = sorted(wh)
+        need_s, need_l = rule.needed_source_size()
+        for k, f in _REDUCED:
+            if short // k >= need_s and long_ // k >= need_l:
+                flag = f
+                break
+    return cv2.imread(str(path), flag)
 
 
 @dataclass
@@ -125,6 +177,9 @@ class OnnxApr:
         so.inter_op_num_threads = 1
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        # No busy-waiting of idle ORT threads: the pipeline shares the cores with OpenCV (SIFT,
+        # matching), and spinning threads steal exactly the CPU those stages need.
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
@@ -133,6 +188,10 @@ class OnnxApr:
 
     def preprocess(self, bgr: np.ndarray) -> np.ndarray:
         return self.info.preprocess.apply(bgr)
+
+    def decode(self, path: str | os.PathLike) -> np.ndarray | None:
+        """The APR's view of an image file (see :func:`decode_for`)."""
+        return decode_for(path, self.info.preprocess)
 
     def infer(self, tensor: np.ndarray) -> np.ndarray:
         """``[N,3,H,W]`` → ``[N,7]`` raw pose output."""

@@ -61,8 +61,10 @@ def _nearest_two_graph():
     from onnx import TensorProto as TP
     from onnx import helper
 
+    # B enters as int8 (b − 128) with zero point −128, so MLAS takes its fast u8×s8 kernels; the
+    # product is still the exact integer a·b.
     nodes = [
-        helper.make_node("MatMulInteger", ["a", "bt"], ["ab"]),  # int32, exact
+        helper.make_node("MatMulInteger", ["a", "bt", "", "bzp"], ["ab"]),  # int32, exact
         helper.make_node("Add", ["ab", "ab"], ["ab2"]),
         helper.make_node("Sub", ["ab2", "bb"], ["score"]),  # 2a·b − ‖b‖² = ‖a‖² − d²
         helper.make_node("Constant", [], ["k"], value=helper.make_tensor("kv", TP.INT64, [1], [2])),
@@ -71,10 +73,11 @@ def _nearest_two_graph():
     g = helper.make_graph(
         nodes, "ksapr_nearest_two",
         [helper.make_tensor_value_info("a", TP.UINT8, ["N", "D"]),
-         helper.make_tensor_value_info("bt", TP.UINT8, ["D", "M"]),
+         helper.make_tensor_value_info("bt", TP.INT8, ["D", "M"]),
          helper.make_tensor_value_info("bb", TP.INT32, [1, "M"])],
         [helper.make_tensor_value_info("top", TP.INT32, ["N", 2]),
          helper.make_tensor_value_info("idx", TP.INT64, ["N", 2])],
+        [helper.make_tensor("bzp", TP.INT8, [], [-128])],
     )
     return helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)]).SerializeToString()
 
@@ -100,6 +103,7 @@ class GemmMatcher:
             so.intra_op_num_threads = self.threads or 0
             so.inter_op_num_threads = 1
             so.log_severity_level = 3
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")  # see ksapr.runtime.apr
             self._sess = ort.InferenceSession(_nearest_two_graph(), so, providers=["CPUExecutionProvider"])
         return self._sess
 
@@ -111,7 +115,8 @@ class GemmMatcher:
         bb = np.einsum("ij,ij->i", b.astype(np.int32), b.astype(np.int32))
         if self.backend == "ort":
             with self._lock:
-                top, _ = self._session().run(None, {"a": a, "bt": np.ascontiguousarray(b.T), "bb": bb[None, :]})
+                bt = np.ascontiguousarray((b.T.astype(np.int16) - 128).astype(np.int8))
+                top, _ = self._session().run(None, {"a": a, "bt": bt, "bb": bb[None, :]})
             return aa - top[:, 0], aa - top[:, 1]
         d = (np.float32(-2.0) * (a.astype(np.float32) @ b.astype(np.float32).T)) + bb.astype(np.float32)[None]
         j = np.argmin(d, axis=1)

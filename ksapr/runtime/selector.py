@@ -50,7 +50,9 @@ class SelectorOptions:
 
     database: str | os.PathLike
     model: str | os.PathLike | None = None  # exported ONNX APR
-    predictions: str | os.PathLike | PoseSet | None = None  # or a pose file of predictions
+    # A pose file of predictions.  Alone: the APR source.  With ``model``: the model still runs
+    # (and is timed) on every frame, but these poses drive retrieval (benchmarking an untrained model).
+    predictions: str | os.PathLike | PoseSet | None = None
     mode: str = "fast"
     d_th: float | None = None
     gamma: int | None = None
@@ -64,8 +66,8 @@ class SelectorOptions:
     def __post_init__(self):
         if self.mode not in MODES:
             raise KsaprError(f"unknown mode {self.mode!r}; choose paper or fast")
-        if (self.model is None) == (self.predictions is None):
-            raise KsaprError("give exactly one APR source: a model (--model) or predictions (--pred)")
+        if self.model is None and self.predictions is None:
+            raise KsaprError("give an APR source: a model (--model) or predictions (--pred)")
         if self.threads < 1:
             raise KsaprError(f"threads must be >= 1, got {self.threads}")
 
@@ -110,11 +112,13 @@ class KeyframeSelector:
         self.features = FeatureOptions.from_params(h["resize"], h["crop"], h["feature_detector"], h["feature_params_json"])
         self._query_sift = FeatureExtractor(self.features)
         self._db_sift = FeatureExtractor(self.features)
+        self.replay = PoseFileApr(o.predictions) if o.predictions is not None else None
         if o.model is not None:
             self.apr = OnnxApr(o.model, self.ort_threads)
-            self._check_conventions()
+            if self.replay is None:
+                self._check_conventions()
         else:
-            self.apr = PoseFileApr(o.predictions)
+            self.apr = self.replay
         self.use_db_features = o.mode == "fast" and self.db.has_features
         self.matcher = BFMatcher() if o.mode == "paper" else GemmMatcher(self.cv_threads)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="ksapr-sift") if o.mode == "fast" else None
@@ -134,8 +138,12 @@ class KeyframeSelector:
                 "frame, or pass --allow-convention-mismatch if you know they agree")
 
     # -- per frame --------------------------------------------------------------------------------
-    def _query_features(self, bgr: np.ndarray, tm: dict) -> tuple[np.ndarray, np.ndarray]:
+    def _query_features(self, src, tm: dict) -> tuple[np.ndarray, np.ndarray]:
+        """``src``: the frame (BGR array) or its file, decoded here at full resolution."""
         t0 = _now()
+        bgr = src if isinstance(src, np.ndarray) else cv2.imread(str(src), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise KsaprError(f"{src}: cannot read image")
         gray = preprocess(bgr, self.features)
         t1 = _now()
         kp, de = self._query_sift(gray)
@@ -155,40 +163,59 @@ class KeyframeSelector:
         out = self.apr.infer(x)
         tm["apr_preprocess"] = 1e3 * (t1 - t0)
         tm["apr"] = 1e3 * (_now() - t1)
-        return out
+        return out if self.replay is None else self.replay.predict(name)
 
     def process_file(self, path: str | os.PathLike, name: str | None = None) -> FrameResult:
-        """Decode an image file, then :meth:`process`; an unreadable file gives ``bad_image``."""
+        """Decode an image file, then :meth:`process`; an unreadable file gives ``bad_image``.
+
+        With an ONNX APR the file is decoded twice, each for its consumer: at a reduced JPEG scale
+        for the APR (``decode``; see :func:`ksapr.runtime.apr.decode_for`) and at full resolution
+        for SIFT (inside ``feature_preprocess``, exactly the pixels the database was built from).
+        In ``fast`` mode the SIFT branch decodes in its own thread, concurrently with the APR."""
         name = name if name is not None else Path(path).name
         t0 = _now()
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        onnx = isinstance(self.apr, OnnxApr)
+        pending = None
+        if onnx and self._pool is not None:
+            ftm: dict[str, float] = {}
+            pending = (self._pool.submit(self._query_features, str(path), ftm), ftm)
+        img = self.apr.decode(path) if onnx else cv2.imread(str(path), cv2.IMREAD_COLOR)
         dt = 1e3 * (_now() - t0)
         if img is None:
             return FrameResult(name, False, "bad_image", timings={"decode": dt, "total": dt},
                                error=f"{path}: cannot read image (missing, empty or not an image)")
-        return self.process(img, name, _t0=t0, _decode_ms=dt)
+        return self.process(img, name, _t0=t0, _decode_ms=dt, _pending=pending,
+                            _features_from=str(path) if onnx else None)
 
-    def process(self, image: np.ndarray, name: str, _t0: float | None = None, _decode_ms: float | None = None) -> FrameResult:
+    def process(self, image: np.ndarray, name: str, _t0: float | None = None, _decode_ms: float | None = None,
+                _pending=None, _features_from=None) -> FrameResult:
         """One frame (uint8 BGR or gray image).  Never raises on bad frame data."""
         t0 = _t0 if _t0 is not None else _now()
+        if cv2.getNumThreads() != self.cv_threads:
+            cv2.setNumThreads(self.cv_threads)  # process-global; selectors with other splits may share it
         tm: dict[str, float] = {}
         if _decode_ms is not None:
             tm["decode"] = _decode_ms
         try:
-            r = self._run(image, name, tm)
+            r = self._run(image, name, tm, _pending, _features_from)
         except Exception as e:  # one bad frame must not stop the loop
             r = FrameResult(name, False, "bad_image", error=f"{type(e).__name__}: {e}")
         r.timings = tm
         tm["total"] = 1e3 * (_now() - t0)
         return r
 
-    def _run(self, image: np.ndarray, name: str, tm: dict) -> FrameResult:
+    def _run(self, image: np.ndarray, name: str, tm: dict, pending=None, features_from=None) -> FrameResult:
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3) \
                 or image.shape[0] < 8 or image.shape[1] < 8:
             desc = getattr(image, "shape", type(image).__name__)
             return FrameResult(name, False, "bad_image", error=f"expected a uint8 image, got {desc}")
-        ftm: dict[str, float] = {}  # filled by the SIFT thread in fast mode
-        fut = self._pool.submit(self._query_features, image, ftm) if self._pool else None
+        if pending is not None:
+            fut, ftm = pending
+        elif self._pool is not None:
+            ftm = {}  # filled by the SIFT thread
+            fut = self._pool.submit(self._query_features, image, ftm)
+        else:
+            fut = None
         out = np.asarray(self._predict(image, name, tm), dtype=np.float64).reshape(-1)
         if out.shape != (7,) or not np.all(np.isfinite(out)) or np.linalg.norm(out[3:]) < 1e-12:
             return FrameResult(name, False, "invalid_pose", error=f"APR output {out.tolist()[:7]} is not a valid pose")
@@ -202,10 +229,10 @@ class KeyframeSelector:
         res.db_index, res.db_name = j, self.db.names[j]
         if fut is not None:
             db_desc = self._db_descriptors(j, tm)
-            kp, q_desc = fut.result()
+            kp, q_desc = fut.result()  # the SIFT thread decoded the same file: same pixels
             tm.update(ftm)
         else:
-            kp, q_desc = self._query_features(image, tm)
+            kp, q_desc = self._query_features(image if features_from is None else features_from, tm)
             db_desc = self._db_descriptors(j, tm)
         t2 = _now()
         res.matches = self.matcher.count(q_desc, db_desc, self.ratio)

@@ -1,0 +1,51 @@
+"""``ksapr-bench``: profile the runtime stage by stage on this CPU."""
+from __future__ import annotations
+
+import sys
+
+from ksapr.cli_util import cli_entry, dumps
+
+
+def parser():
+    import argparse
+
+    p = argparse.ArgumentParser(prog="ksapr-bench", description="Per-stage CPU profile of the KS-APR runtime, "
+                                "side by side with the paper's iPhone and PC figures.")
+    p.add_argument("--db", required=True)
+    p.add_argument("--model", help="exported ONNX APR (timed on every frame)")
+    p.add_argument("--pred", help="pose file; with --model it drives retrieval while the model is timed")
+    p.add_argument("--image-root", help="query images (names as in --pred); default: the database's own images")
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--mode", default="both", choices=["paper", "fast", "both"])
+    p.add_argument("--sweep", action="store_true", help="retrieval / matching / SIFT scaling tables (+ PNG plots)")
+    p.add_argument("--out", help="write bench.md, bench.json (and plots) here")
+    p.add_argument("--json", action="store_true")
+    return p
+
+
+@cli_entry
+def main(argv=None) -> int:
+    from ksapr.device_bench.bench import BenchOptions, run_bench
+    from ksapr.device_bench.report import stage_table, summary_lines, sweep_lines, write_reports
+
+    a = parser().parse_args(argv)
+    modes = ("paper", "fast") if a.mode == "both" else (a.mode,)
+    r = run_bench(BenchOptions(a.db, a.model, a.pred, a.image_root, a.frames, a.warmup, a.threads, modes, a.sweep,
+                               progress=not a.json))
+    files = write_reports(r, a.out) if a.out else []
+    if a.json:
+        print(dumps(r))
+        return 0
+    print("\n".join(stage_table(r)))
+    print("\n".join(summary_lines(r)))
+    if "sweep" in r:
+        print("\n".join(sweep_lines(r["sweep"])))
+    for f in files:
+        print(f"wrote {f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""Reports of a ``ksapr-bench`` run: terminal table, Markdown, JSON and (optional) PNG plots."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ksapr.cli_util import dumps
+from ksapr.io import atomic_write_text
+
+ROWS = (("decode", "decode"), ("apr_preprocess", "APR preprocess"), ("apr", "APR"), ("retrieve", "retrieval"),
+        ("feature_preprocess", "feature preprocess"), ("query_features", "SIFT (query)"),
+        ("db_features", "db features"), ("match", "match + ratio test"), ("total", "end to end"))
+
+
+def _f(d, key="median"):
+    return "-" if not d else f"{d[key]:.2f}"
+
+
+def stage_table(r: dict) -> list[str]:
+    modes = list(r["stages"])
+    head = "| stage | " + " | ".join(f"{m} median / p90 (ms)" for m in modes) + " | paper PC | paper iPhone 14 Pro Max |"
+    lines = [head, "|" + "---|" * (len(modes) + 3)]
+    for key, label in ROWS:
+        cells = [f"{_f(r['stages'][m].get(key))} / {_f(r['stages'][m].get(key), 'p90')}" for m in modes]
+        pc = r["paper"]["pc"].get(key) or ""
+        ip = r["paper"]["iphone14promax"].get(key) or ""
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {pc} | {ip} |")
+    return lines
+
+
+def summary_lines(r: dict) -> list[str]:
+    out = []
+    if "apr_alone" in r:
+        out.append(f"APR alone (decode + preprocess + inference): {r['apr_alone']['median']:.2f} ms median")
+        for m, v in r["added_latency"].items():
+            e2e = r["end_to_end"][m]
+            out.append(f"{m}: end to end {e2e['median']:.2f} ms ({e2e['fps']:.1f} fps), added by KS {v:.2f} ms, "
+                       f"threads ORT {r['threads'][m]['ort']} / OpenCV {r['threads'][m]['cv']}")
+        if "added_latency_ratio" in r:
+            out.append(f"added_latency_ratio (fast ÷ paper): {r['added_latency_ratio']:.3f}")
+    if r.get("decisions_agree") is not None:
+        out.append(f"paper and fast agree on {100 * r['decisions_agree']:.1f}% of keyframe decisions")
+    mt = r.get("matcher")
+    if mt:
+        out.append(f"matcher on real descriptor pairs (~{mt['mean_keypoints']:.0f} keypoints): BFMatcher "
+                   f"{mt['bf_ms']:.2f} ms, GEMM {mt['gemm_ms']:.2f} ms → ratio {mt['gemm_over_bf']:.3f}; "
+                   f"same counts on {100 * mt['counts_equal']:.0f}% of pairs")
+    if "apr_gflops" in r:
+        m = r["model"]
+        out.append(f"APR: {r['apr_gflop_count']:.2f} GFLOP per frame → {r['apr_gflops']:.1f} GFLOP/s achieved vs "
+                   f"{r['gemm_peak_gflops']:.1f} GFLOP/s float32 GEMM peak ({100 * r['apr_share_of_peak']:.0f}%)")
+        out.append("model variants (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in m["variants_ms"].items())
+                   + (f"; torch eager {m['torch_eager_ms']:.2f} (ORT ÷ torch {m['ort_over_torch']:.2f})"
+                      if m.get("torch_eager_ms") else "; torch not installed"))
+    e = r["env"]
+    out.append(f"env: {e['cpu']}, {e['cores']} cores, threads {e['threads']}, onnxruntime {e['onnxruntime']}, "
+               f"OpenCV {e['opencv']}, numpy {e['numpy']}, ksapr {e['ksapr']}")
+    return out
+
+
+def sweep_lines(sw: dict) -> list[str]:
+    out = ["", "| database poses | retrieval batched µs/query | single µs/query |", "|---|---|---|"]
+    out += [f"| {x['db_size']:,} | {x['batch_us']:.2f} | {x['single_us']:.1f} |" for x in sw["retrieval"]]
+    out += ["", "| keypoints per image | BFMatcher ms | GEMM ms | GEMM ÷ BF |", "|---|---|---|---|"]
+    out += [f"| {x['keypoints']} | {x['bf_ms']:.2f} | {x['gemm_ms']:.2f} | {x['ratio']:.3f} |" for x in sw["matching"]]
+    out += ["", "| feature image size | SIFT ms | keypoints |", "|---|---|---|"]
+    out += [f"| {x['size']}² | {x['ms']:.2f} | {x['keypoints']} |" for x in sw["sift"]]
+    return out
+
+
+def markdown(r: dict) -> str:
+    lines = ["# ksapr-bench report", "", f"{r['n_frames']} frames per mode, modes interleaved frame by frame.", ""]
+    lines += stage_table(r) + [""] + [f"- {s}" for s in summary_lines(r)]
+    if "sweep" in r:
+        lines += ["", "## Scaling sweep"] + sweep_lines(r["sweep"])
+    return "\n".join(lines) + "\n"
+
+
+def plots(sw: dict, out: Path) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    files = []
+    for key, x, ys, xl, yl in (
+        ("retrieval", "db_size", ("batch_us", "single_us"), "database poses", "µs per query"),
+        ("matching", "keypoints", ("bf_ms", "gemm_ms"), "keypoints per image", "ms"),
+        ("sift", "size", ("ms",), "image side (px)", "SIFT ms"),
+    ):
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for y in ys:
+            ax.plot([p[x] for p in sw[key]], [p[y] for p in sw[key]], marker="o", label=y)
+        if key == "retrieval":
+            ax.set_xscale("log")
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        p = out / f"sweep_{key}.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        files.append(str(p))
+    return files
+
+
+def write_reports(r: dict, out: str | Path) -> list[str]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "bench.json", json.dumps(json.loads(dumps(r)), indent=1) + "\n")
+    atomic_write_text(out / "bench.md", markdown(r))
+    files = [str(out / "bench.json"), str(out / "bench.md")]
+    if "sweep" in r:
+        files += plots(r["sweep"], out)
+    return files

@@ -1,0 +1,52 @@
+import json
+import math
+
+import pytest
+
+from ksapr.device_bench.cli import main as bench_main
+from ksapr.export.dbpack import PackOptions, pack_dataset
+from ksapr.datasets import load_dataset
+from ksapr.posefile import write_poses
+
+from synth import make_7scenes, make_pose_onnx
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = make_7scenes(tmp_path_factory.mktemp("ds") / "s", n=5)
+    d = tmp_path_factory.mktemp("b")
+    ds = load_dataset(root)
+    pack_dataset(ds, d / "s.ksdb", PackOptions(d_th=0.3, progress=False))
+    write_poses(d / "pred.txt", ds.poses.subset(range(4)))
+    model = make_pose_onnx(d / "m.onnx", [0, 0, 0, 1, 0, 0, 0], size=(64, 64))
+    return root, d, model
+
+
+def test_bench_smoke_structure_and_finite_ratios(setup, tmp_path, capsys):
+    root, d, model = setup
+    out = tmp_path / "rep"
+    rc = bench_main(["--db", str(d / "s.ksdb"), "--model", str(model), "--pred", str(d / "pred.txt"),
+                     "--image-root", str(root), "--frames", "3", "--warmup", "1", "--out", str(out), "--json"])
+    assert rc == 0
+    r = json.loads(capsys.readouterr().out)
+    assert set(r["stages"]) == {"paper", "fast"}
+    for m in ("paper", "fast"):
+        assert {"median", "p90", "p99"} <= set(r["stages"][m]["total"])
+        assert r["end_to_end"][m]["fps"] > 0
+    assert math.isfinite(r["added_latency_ratio"]) and r["decisions_agree"] == 1.0
+    assert r["gemm_peak_gflops"] > 0 and r["apr_gflops"] >= 0
+    assert r["matcher"]["counts_equal"] == 1.0
+    assert {"onnxruntime", "opencv", "cpu", "threads"} <= set(r["env"])
+    assert r["paper"]["iphone14promax"]["apr"] == "39.5"
+    assert (out / "bench.md").read_text().startswith("# ksapr-bench report")
+    assert json.loads((out / "bench.json").read_text())["n_frames"] == 3
+
+
+def test_bench_db_images_as_queries_and_sweep(setup, capsys):
+    _, d, _ = setup
+    rc = bench_main(["--db", str(d / "s.ksdb"), "--pred", str(d / "pred.txt"), "--frames", "2", "--warmup", "0",
+                     "--mode", "fast", "--sweep"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "database poses" in out and "keypoints per image" in out and "SIFT ms" in out
+    assert bench_main(["--db", str(d / "s.ksdb"), "--frames", "2"]) == 2
