@@ -85,6 +85,42 @@ def run_model(a) -> int:
     return 0
 
 
+def _add_unity(sub):
+    p = sub.add_parser("unity", help="assemble (or --verify) a Unity + OpenCVforUnity bundle")
+    p.add_argument("--model", help="exported ONNX APR")
+    p.add_argument("--db", help=".ksdb database")
+    p.add_argument("--out", help="bundle folder (written atomically)")
+    p.add_argument("--zip", action="store_true", help="also write OUT.zip")
+    p.add_argument("--verify", metavar="DIR", help="check an existing bundle instead of building one")
+    p.add_argument("--allow-convention-mismatch", action="store_true")
+    p.add_argument("--json", action="store_true")
+
+
+def run_unity(a) -> int:
+    from ksapr.errors import BundleError
+    from ksapr.unity_bridge.bundle import build_bundle, verify_bundle
+
+    if a.verify:
+        r = verify_bundle(a.verify)
+        print(dumps(r) if a.json else f"{r['bundle']}: ok — {r['files']} files match the manifest, "
+              f"model runs (pose {['%.3g' % v for v in r['model_pose_on_image0']]} on stored image 0), "
+              f"Unity Sentis compatible: {r['unity_compatible']}")
+        return 0
+    if not (a.model and a.db and a.out):
+        raise BundleError("need --model, --db and --out (or --verify DIR)")
+    rep = build_bundle(a.model, a.db, a.out, a.zip, a.allow_convention_mismatch)
+    if a.json:
+        print(dumps({"out": str(rep.out), "scene": rep.scene, "files": rep.files, "unity_compatible": rep.unity_compatible,
+                     "problems": rep.problems, "zip": str(rep.zip_path) if rep.zip_path else None}))
+        return 0
+    print(f"bundle for scene {rep.scene!r} → {rep.out}")
+    for rel, f in rep.files.items():
+        print(f"  {f['bytes'] / 1e6:>8.2f} MB  {rel}")
+    if rep.zip_path:
+        print(f"  zip: {rep.zip_path} ({rep.zip_path.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
 def _add_inspect(sub):
     p = sub.add_parser("inspect", help="check every checksum of a .ksdb and describe it")
     p.add_argument("file")
@@ -177,13 +213,14 @@ def parser() -> argparse.ArgumentParser:
     _add_model(sub)
     _add_db(sub)
     _add_inspect(sub)
+    _add_unity(sub)
     return ap
 
 
 @cli_entry
 def main(argv=None) -> int:
     a = parser().parse_args(argv)
-    return {"model": run_model, "db": run_db, "inspect": run_inspect}[a.cmd](a)
+    return {"model": run_model, "db": run_db, "inspect": run_inspect, "unity": run_unity}[a.cmd](a)
 
 
 if __name__ == "__main__":

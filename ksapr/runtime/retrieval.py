@@ -80,11 +80,11 @@ def retrieve_literal(positions, rotations, t, q, d_th: float, quat_distance: str
     for i in range(len(p)):
         dx, dy, dz = x[0] - p[i, 0], x[1] - p[i, 1], x[2] - p[i, 2]
         if math.sqrt(dx * dx + dy * dy + dz * dz) <= d_th:
-            a = (qw - r[i, 0]) ** 2 + (qx - r[i, 1]) ** 2 + (qy - r[i, 2]) ** 2 + (qz - r[i, 3]) ** 2
-            dist = math.sqrt(a)
+            a0, a1, a2, a3 = qw - r[i, 0], qx - r[i, 1], qy - r[i, 2], qz - r[i, 3]
+            dist = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
             if quat_distance == "sign_invariant":
-                b = (qw + r[i, 0]) ** 2 + (qx + r[i, 1]) ** 2 + (qy + r[i, 2]) ** 2 + (qz + r[i, 3]) ** 2
-                dist = min(dist, math.sqrt(b))
+                b0, b1, b2, b3 = qw + r[i, 0], qx + r[i, 1], qy + r[i, 2], qz + r[i, 3]
+                dist = min(dist, math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3))
             if dist <= best:
                 best, best_j = dist, i
     return best_j

@@ -1,0 +1,236 @@
+"""``ksapr-export unity``: the bundle a Unity + OpenCVforUnity app drops into its project, and its verifier.
+
+Layout::
+
+    DIR/Assets/StreamingAssets/KSAPR/<scene>/model.onnx, database.ksdb, manifest.json
+    DIR/Assets/KSAPR/Scripts/KsAprDatabase.cs, KsAprRetrieval.cs, PoseConversion.cs, KsAprLocalizer.cs
+    DIR/README.md
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ksapr import __version__
+from ksapr.errors import BundleError, KsaprError
+from ksapr.io import atomic_dir, atomic_path, atomic_write_text
+
+HERE = Path(__file__).parent
+TEMPLATES = HERE / "templates"
+SCHEMA = HERE / "manifest.schema.json"
+SCRIPTS = ("KsAprDatabase.cs", "KsAprRetrieval.cs", "PoseConversion.cs", "KsAprLocalizer.cs")
+MANIFEST_VERSION = 1
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _scene_name(s: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9_.-]+", "_", s).strip("_.") or "scene"
+    return s
+
+
+def render_script(name: str, values: dict) -> str:
+    text = (TEMPLATES / name).read_text()
+    for k, v in values.items():
+        text = text.replace("{{" + k + "}}", str(v))
+    left = re.findall(r"\{\{[A-Z_]+\}\}", text)
+    if left:
+        raise BundleError(f"template {name}: unfilled placeholders {sorted(set(left))}")
+    return text
+
+
+@dataclass
+class BundleReport:
+    out: Path
+    scene: str
+    files: dict
+    unity_compatible: bool
+    problems: list
+    zip_path: Path | None = None
+
+
+def _model_and_db(model: str, db_path: str):
+    import onnx
+
+    from ksapr.export.unity_lint import lint_model
+    from ksapr.runtime.apr import OnnxApr
+    from ksapr.runtime.database import open_database
+
+    apr = OnnxApr(model)
+    db = open_database(db_path)
+    db.verify()
+    lint = lint_model(onnx.load(str(model), load_external_data=False))
+    return apr, db, lint
+
+
+def build_manifest(apr, db, lint, scene: str, files: dict) -> dict:
+    info = apr.info
+    meta = db.metadata
+    inp = apr.session.get_inputs()[0]
+    pre = json.loads(info.preprocess.to_json())
+    return {
+        "format_version": MANIFEST_VERSION, "ksapr_version": __version__, "scene": scene, "files": files,
+        "model": {
+            "file": "model.onnx", "architecture": info.architecture, "opset": lint.opset,
+            "input_name": inp.name, "input_shape": [d if isinstance(d, int) else str(d) for d in inp.shape],
+            "input_range": info.metadata.get("input_range", "[0, 1]"), "color_order": info.metadata.get("color_order", "RGB"),
+            "normalization": info.metadata.get("normalization", "in-graph"), "preprocess": pre,
+            "output_name": "pose", "output": info.metadata.get("output", "pose [N,7]"),
+            "pose_convention": "camera-to-world; x y z qw qx qy qz; unit quaternion",
+        },
+        "database": {
+            "file": "database.ksdb", "n_images": db.n, "image_size": list(db.image_size), "encoding": db.encoding,
+            "resize": int(meta["resize"]), "crop": int(meta["crop"]),
+            "features": None if not db.has_features else {
+                "detector": meta["feature_detector"], "params": meta["feature_params"],
+                "max_features": meta["max_features"], "keypoint_dtype": meta["keypoint_dtype"]},
+        },
+        "params": {"d_th": db.params.d_th, "gamma": db.params.gamma, "ratio": db.params.ratio},
+        "pose_frame": meta["pose_frame"], "camera_axes": meta["camera_axes"],
+        "unity": {"compatible": lint.ok, "opset": lint.opset, "unsupported_ops": lint.unsupported + lint.quantized,
+                  "problems": lint.problems, "lint_source": lint.source},
+    }
+
+
+def build_bundle(model: str, db_path: str, out: str, zip_: bool = False, allow_convention_mismatch: bool = False,
+                 warn=lambda s: print(s, file=sys.stderr)) -> BundleReport:
+    apr, db, lint = _model_and_db(model, db_path)
+    info, meta = apr.info, db.metadata
+    for key, mv, dv in (("pose frame", info.pose_frame, meta["pose_frame"]), ("camera axes", info.camera_axes, meta["camera_axes"])):
+        if mv and dv and mv != dv and not allow_convention_mismatch:
+            raise BundleError(f"model and database disagree on {key}: {mv!r} vs {dv!r} "
+                              "(--allow-convention-mismatch if you know they agree)")
+    if not lint.ok:
+        warn("WARNING: the model fails the Unity Sentis lint — " + "; ".join(lint.problems)
+             + " (recorded in manifest.json; use the onnxruntime-unity plugin or re-export)")
+    scene = _scene_name(meta["scene"] or Path(db_path).stem)
+    h, w = info.preprocess.size
+    values = {"SCENE": scene, "KSAPR_VERSION": __version__, "D_TH": f"{db.params.d_th:g}", "GAMMA": db.params.gamma,
+              "RATIO": f"{db.params.ratio:g}", "INPUT_H": h, "INPUT_W": w, "PREPROCESS_RULE": info.preprocess.rule,
+              "SHORT_SIDE": info.preprocess.short_side or max(h, w), "FEAT_RESIZE": int(meta["resize"]),
+              "FEAT_CROP": int(meta["crop"])}
+    out = Path(out)
+    with atomic_dir(out) as tmp:
+        assets = tmp / "Assets" / "StreamingAssets" / "KSAPR" / scene
+        scripts = tmp / "Assets" / "KSAPR" / "Scripts"
+        assets.mkdir(parents=True)
+        scripts.mkdir(parents=True)
+        shutil.copyfile(model, assets / "model.onnx")
+        shutil.copyfile(db_path, assets / "database.ksdb")
+        for name in SCRIPTS:
+            (scripts / name).write_text(render_script(name, values))
+        (tmp / "README.md").write_text(bundle_readme(scene, values, lint))
+        files = {str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": sha256(p)}
+                 for p in sorted(tmp.rglob("*")) if p.is_file()}
+        manifest = build_manifest(apr, db, lint, scene, files)
+        (assets / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    db.close()
+    zip_path = None
+    if zip_:
+        zip_path = out.with_suffix(".zip")
+        with atomic_path(zip_path, suffix=".zip") as tmpzip:
+            base = str(tmpzip)[:-4]
+            shutil.make_archive(base, "zip", out)
+            os.replace(base + ".zip", tmpzip)
+    return BundleReport(out, scene, files, lint.ok, lint.problems, zip_path)
+
+
+def verify_bundle(path: str) -> dict:
+    """Re-hash every file, open the database, run the model on one stored image through the reference
+    runtime and check manifest ↔ files; :class:`BundleError` lists every mismatch."""
+    root = Path(path)
+    found = list(root.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
+    if len(found) != 1:
+        raise BundleError(f"{root}: expected one Assets/StreamingAssets/KSAPR/<scene>/manifest.json, found {len(found)}")
+    mpath = found[0]
+    try:
+        man = json.loads(mpath.read_text())
+    except ValueError as e:
+        raise BundleError(f"{mpath}: not valid JSON ({e})") from None
+    bad = []
+    for rel, f in man.get("files", {}).items():
+        p = root / rel
+        if not p.is_file():
+            bad.append(f"{rel}: missing")
+        elif p.stat().st_size != f.get("bytes"):
+            bad.append(f"{rel}: {p.stat().st_size} bytes, manifest says {f.get('bytes')}")
+        elif sha256(p) != f.get("sha256"):
+            bad.append(f"{rel}: sha256 differs from the manifest")
+    for s in SCRIPTS:
+        if f"Assets/KSAPR/Scripts/{s}" not in man.get("files", {}):
+            bad.append(f"Assets/KSAPR/Scripts/{s}: not in the manifest")
+    scene_dir = mpath.parent
+    if bad:
+        raise BundleError(f"{root}: " + "; ".join(bad))
+    try:
+        apr, db, lint = _model_and_db(str(scene_dir / "model.onnx"), str(scene_dir / "database.ksdb"))
+    except KsaprError as e:
+        raise BundleError(f"{root}: {e}") from None
+    want = build_manifest(apr, db, lint, man.get("scene", ""), man.get("files", {}))
+    for key in ("model", "database", "params", "pose_frame", "camera_axes", "unity"):
+        if want[key] != man.get(key):
+            bad.append(f"manifest '{key}' does not match the files ({man.get(key)!r} vs {want[key]!r})")
+    img = cv2.cvtColor(db.image(0), cv2.COLOR_GRAY2BGR)
+    pose = apr.infer(apr.preprocess(img))
+    if pose.shape != (1, 7) or not np.all(np.isfinite(pose)):
+        bad.append(f"model output on a stored image is not a finite [1,7] pose: {pose.tolist()}")
+    from ksapr.runtime.retrieval import PoseRetriever
+
+    j = PoseRetriever(db.positions, db.rotations, db.params.d_th).query(pose[0, :3], pose[0, 3:])
+    db.close()
+    if bad:
+        raise BundleError(f"{root}: " + "; ".join(bad))
+    return {"bundle": str(root), "scene": man["scene"], "files": len(man["files"]), "unity_compatible": man["unity"]["compatible"],
+            "model_pose_on_image0": pose[0].tolist(), "retrieved_for_it": int(j)}
+
+
+def bundle_readme(scene: str, v: dict, lint) -> str:
+    compat = "passes" if lint.ok else "FAILS (" + "; ".join(lint.problems) + ")"
+    return f"""# KS-APR bundle for scene `{scene}` (ksapr {__version__})
+
+## Packages
+- Unity Inference Engine (`com.unity.ai.inference`, formerly Sentis) — runs `model.onnx` (opset ≤ 15).
+  The model {compat} the Sentis operator lint. Alternative: the onnxruntime-unity plugin, which
+  can load `model.onnx` (or an int8 / ORT-format export) straight from StreamingAssets.
+- OpenCV for Unity 3.x (Enox Software): `OpenCVForUnity.CoreModule`, `.Features2dModule`
+  (SIFT, BFMatcher / DescriptorMatcher), `.ImgcodecsModule`, `.ImgprocModule`, `.UnityIntegration`.
+- AR Foundation (ARKit / ARCore) for tracking between keyframes.
+
+## Steps
+1. Copy `Assets/` into your project (`Assets/StreamingAssets/KSAPR/{scene}/` holds the model, the
+   database and `manifest.json`; `Assets/KSAPR/Scripts/` the C# scripts).
+2. Inference Engine imports ONNX only from the Assets folder proper: copy `model.onnx` to e.g.
+   `Assets/KSAPR/Models/` and assign it to the `modelAsset` field of `KsAprLocalizer`.
+3. Add `KsAprLocalizer` to a GameObject; set `arCamera` to the AR Camera's transform (XR Origin).
+4. Each camera frame (e.g. from `ARCameraManager.TryAcquireLatestCpuImage`, converted to a
+   `Texture2D`): call `ProcessFrame(texture)`. Subscribe to `OnPose(position, rotation, isKeyframe)`:
+   keyframes carry the verified APR pose, other frames the pose bridged by AR tracking.
+5. On Android, StreamingAssets are inside the APK: load `database.ksdb` with `UnityWebRequest`
+   and pass the bytes to `KsAprDatabase.Load`.
+
+## What the scripts do
+- `KsAprDatabase.cs`: dependency-free `.ksdb` reader (bounds checks, identifier, version, CRC32).
+- `KsAprRetrieval.cs`: paper Algorithm 1, exactly as the Python runtime (last of equal minima wins).
+- `PoseConversion.cs`: dataset camera-to-world pose → Unity (left-handed, Y up): world Y flipped,
+  camera axes from the database's `camera_axes`.
+- `KsAprLocalizer.cs`: APR → retrieval → SIFT (query and stored image) → `knnMatch(k=2)` → ratio
+  {v['RATIO']} → keyframe iff ≥ γ = {v['GAMMA']} good matches (d_th {v['D_TH']}).
+  Model input {v['INPUT_H']}×{v['INPUT_W']} RGB in [0, 1] ({v['PREPROCESS_RULE']}); feature images
+  {v['FEAT_RESIZE']}² → centre crop {v['FEAT_CROP']}², gray.
+"""

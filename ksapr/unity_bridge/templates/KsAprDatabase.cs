@@ -1,0 +1,272 @@
+// ksapr — dependency-free reader of the .ksdb database (FlatBuffers, schema ksapr/schema/ksdb.fbs).
+// Reads the FlatBuffers wire format directly (root offset, vtables, vectors), checks the file
+// identifier "KSDB", the format version, the header CRC32 and every offset / length before use, and
+// each image / feature block's CRC32 on first read.  Any problem throws KsAprFormatException.
+// Field slots follow the declaration order in ksdb.fbs (as ksapr.runtime.database does).
+using System;
+using System.Globalization;
+using System.Text;
+
+namespace KsApr
+{
+    public sealed class KsAprFormatException : Exception
+    {
+        public KsAprFormatException(string message) : base(message) { }
+    }
+
+    public sealed class KsAprDatabase
+    {
+        public const uint SupportedFormatVersion = 1;
+        const int F_FORMAT = 0, F_HEADER = 1, F_HEADER_CRC = 2, F_POS = 3, F_ROT = 4, F_NAME_DATA = 5, F_NAME_OFF = 6,
+            F_IMG = 7, F_IMG_OFF = 8, F_IMG_CRC = 9, F_KP = 10, F_DESC = 11, F_FEAT_OFF = 12, F_FEAT_CRC = 13;
+        const int H_N = 1, H_W = 2, H_H = 3, H_ENC = 4, H_DTH = 8, H_GAMMA = 9, H_RATIO = 10, H_DET = 11,
+            H_KPDT = 14, H_DDIM = 15, H_SCENE = 16, H_FRAME = 18, H_AXES = 19;
+
+        readonly byte[] buf;
+        readonly int imgStart, kpStart, descStart;
+        readonly ulong[] imageOffsets;
+        readonly uint[] imageCrc, featureOffsets, featureCrc;
+        readonly bool[] imageChecked, featureChecked;
+
+        public int Count { get; private set; }
+        public string[] Names { get; private set; }
+        public float[] Positions { get; private set; }   // 3 per image
+        public float[] Rotations { get; private set; }   // 4 per image: w, x, y, z (camera-to-world)
+        public double DTh { get; private set; }
+        public int Gamma { get; private set; }
+        public double Ratio { get; private set; }
+        public int ImageWidth { get; private set; }
+        public int ImageHeight { get; private set; }
+        public string Encoding { get; private set; }     // raw | jpeg | png
+        public string FeatureDetector { get; private set; }
+        public string KeypointDtype { get; private set; }
+        public int DescriptorDim { get; private set; }
+        public string Scene { get; private set; }
+        public string PoseFrame { get; private set; }
+        public string CameraAxes { get; private set; }
+        public bool HasFeatures { get { return FeatureDetector.Length > 0; } }
+
+        static KsAprFormatException Bad(string m) { return new KsAprFormatException(".ksdb: " + m); }
+
+        // -- bounds-checked little-endian reads over a region [0, size) of buf starting at base ---------
+        struct View
+        {
+            public byte[] B; public int Base, Size;
+            public uint U32(int p) { Need(p, 4); int a = Base + p; return (uint)(B[a] | B[a + 1] << 8 | B[a + 2] << 16 | B[a + 3] << 24); }
+            public int I32(int p) { return (int)U32(p); }
+            public ushort U16(int p) { Need(p, 2); int a = Base + p; return (ushort)(B[a] | B[a + 1] << 8); }
+            public byte U8(int p) { Need(p, 1); return B[Base + p]; }
+            public float F32(int p) { return BitConverter.ToSingle(BitConverter.GetBytes(U32(p)), 0); }
+            public void Need(long p, long n) { if (p < 0 || n < 0 || p + n > Size) throw Bad("offset " + p + " outside the data (" + Size + " bytes); truncated or corrupt"); }
+        }
+
+        // Field positions of a table: absolute offsets (within the view) or 0 when absent.
+        static int[] Fields(View v, int table, int n, string what)
+        {
+            int vt = table - v.I32(table);
+            int vsize = v.U16(vt), tsize = v.U16(vt + 2);
+            if (vsize < 4 || (vsize & 1) != 0 || tsize < 4) throw Bad(what + " table header is corrupt");
+            v.Need(vt, vsize); v.Need(table, tsize);
+            var f = new int[n];
+            for (int i = 0; i < n; i++)
+            {
+                int slot = 4 + 2 * i;
+                int fo = slot + 2 <= vsize ? v.U16(vt + slot) : 0;
+                if (fo != 0 && fo >= tsize) throw Bad(what + " field " + i + " outside its table");
+                f[i] = fo == 0 ? 0 : table + fo;
+            }
+            return f;
+        }
+
+        // (start, count) of a vector field; count 0 when absent.
+        static void Vector(View v, int field, int elem, out int start, out int count, string what)
+        {
+            start = 0; count = 0;
+            if (field == 0) return;
+            int vec = field + (int)v.U32(field);
+            uint n = v.U32(vec);
+            if (n > int.MaxValue / Math.Max(elem, 1)) throw Bad(what + " length is implausible");
+            start = vec + 4; count = (int)n;
+            v.Need(start, (long)count * elem);
+        }
+
+        static string Str(View v, int field, string what)
+        {
+            if (field == 0) return "";
+            Vector(v, field, 1, out int s, out int n, what);
+            v.Need(s, n + 1);
+            if (v.B[v.Base + s + n] != 0) throw Bad(what + " is not NUL-terminated");
+            return System.Text.Encoding.UTF8.GetString(v.B, v.Base + s, n);
+        }
+
+        static uint U32Field(View v, int field, uint dflt) { return field == 0 ? dflt : v.U32(field); }
+
+        static readonly uint[] CrcTable = MakeCrcTable();
+        static uint[] MakeCrcTable()
+        {
+            var t = new uint[256];
+            for (uint i = 0; i < 256; i++)
+            {
+                uint c = i;
+                for (int k = 0; k < 8; k++) c = (c & 1) != 0 ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+                t[i] = c;
+            }
+            return t;
+        }
+        public static uint Crc32(byte[] b, int start, int count, uint crc = 0)
+        {
+            crc = ~crc;
+            for (int i = start; i < start + count; i++) crc = CrcTable[(crc ^ b[i]) & 0xFF] ^ (crc >> 8);
+            return ~crc;
+        }
+
+        public static KsAprDatabase Load(byte[] data) { return new KsAprDatabase(data); }
+
+        KsAprDatabase(byte[] data)
+        {
+            if (data == null || data.Length < 16) throw Bad("too small to be a .ksdb");
+            buf = data;
+            if (data[4] != (byte)'K' || data[5] != (byte)'S' || data[6] != (byte)'D' || data[7] != (byte)'B')
+                throw Bad("not a .ksdb file (bad identifier)");
+            var v = new View { B = data, Base = 0, Size = data.Length };
+            int root = (int)v.U32(0);
+            int[] f = Fields(v, root, 14, "Database");
+            uint version = U32Field(v, f[F_FORMAT], 0);
+            if (version != SupportedFormatVersion)
+                throw Bad("format version " + version + " is not supported (this reader reads " + SupportedFormatVersion + ")");
+            Vector(v, f[F_HEADER], 1, out int hs, out int hn, "header");
+            if (hn == 0) throw Bad("header is missing");
+            if (Crc32(data, hs, hn) != U32Field(v, f[F_HEADER_CRC], 0)) throw Bad("header checksum mismatch");
+            var h = new View { B = data, Base = hs, Size = hn };
+            int[] hf = Fields(h, (int)h.U32(0), 28, "Header");
+            Count = (int)U32Field(h, hf[H_N], 0);
+            ImageWidth = (int)U32Field(h, hf[H_W], 0);
+            ImageHeight = (int)U32Field(h, hf[H_H], 0);
+            int enc = hf[H_ENC] == 0 ? 1 : h.U8(hf[H_ENC]);
+            Encoding = enc == 0 ? "raw" : enc == 1 ? "jpeg" : enc == 2 ? "png" : null;
+            if (Encoding == null) throw Bad("unknown image encoding " + enc);
+            DTh = Short(hf[H_DTH] == 0 ? 0f : h.F32(hf[H_DTH]));
+            Gamma = (int)U32Field(h, hf[H_GAMMA], 0);
+            Ratio = Short(hf[H_RATIO] == 0 ? 0f : h.F32(hf[H_RATIO]));
+            FeatureDetector = Str(h, hf[H_DET], "feature_detector");
+            KeypointDtype = Str(h, hf[H_KPDT], "keypoint_dtype");
+            DescriptorDim = (int)U32Field(h, hf[H_DDIM], 0);
+            Scene = Str(h, hf[H_SCENE], "scene");
+            PoseFrame = Str(h, hf[H_FRAME], "pose_frame");
+            CameraAxes = Str(h, hf[H_AXES], "camera_axes");
+
+            Vector(v, f[F_POS], 4, out int ps, out int pn, "positions");
+            Vector(v, f[F_ROT], 4, out int rs, out int rn, "rotations");
+            if (pn != 3 * Count || rn != 4 * Count) throw Bad("pose arrays do not match n_images=" + Count);
+            Positions = Floats(ps, pn);
+            Rotations = Floats(rs, rn);
+            Vector(v, f[F_NAME_DATA], 1, out int nds, out int ndn, "name_data");
+            Vector(v, f[F_NAME_OFF], 4, out int nos, out int non, "name_offsets");
+            if (non != Count + 1) throw Bad("name_offsets has " + non + " entries, expected " + (Count + 1));
+            uint[] no = UInts(nos, non);
+            Names = new string[Count];
+            for (int i = 0; i < Count; i++)
+            {
+                if (no[i] > no[i + 1] || no[i + 1] > ndn) throw Bad("name offsets are corrupt");
+                Names[i] = System.Text.Encoding.UTF8.GetString(buf, nds + (int)no[i], (int)(no[i + 1] - no[i]));
+            }
+            Vector(v, f[F_IMG], 1, out imgStart, out int imgLen, "image_data");
+            Vector(v, f[F_IMG_OFF], 8, out int ios, out int ion, "image_offsets");
+            Vector(v, f[F_IMG_CRC], 4, out int ics, out int icn, "image_crc32");
+            if (ion != Count + 1 || icn != Count) throw Bad("image index does not match n_images");
+            imageOffsets = new ulong[ion];
+            for (int i = 0; i < ion; i++)
+            {
+                imageOffsets[i] = v.U32(ios + 8 * i) | (ulong)v.U32(ios + 8 * i + 4) << 32;
+                if ((i > 0 && imageOffsets[i] < imageOffsets[i - 1]) || imageOffsets[i] > (ulong)imgLen) throw Bad("image offsets are corrupt");
+            }
+            imageCrc = UInts(ics, icn);
+            imageChecked = new bool[Count];
+            featureChecked = new bool[Count];
+            if (HasFeatures)
+            {
+                if (KeypointDtype != "float32" && KeypointDtype != "float16") throw Bad("unknown keypoint dtype " + KeypointDtype);
+                Vector(v, f[F_KP], 1, out kpStart, out int kpLen, "keypoint_data");
+                Vector(v, f[F_DESC], 1, out descStart, out int descLen, "descriptor_data");
+                Vector(v, f[F_FEAT_OFF], 4, out int fos, out int fon, "feature_offsets");
+                Vector(v, f[F_FEAT_CRC], 4, out int fcs, out int fcn, "feature_crc32");
+                if (fon != Count + 1 || fcn != Count) throw Bad("feature index does not match n_images");
+                featureOffsets = UInts(fos, fon);
+                featureCrc = UInts(fcs, fcn);
+                for (int i = 1; i < fon; i++) if (featureOffsets[i] < featureOffsets[i - 1]) throw Bad("feature offsets decrease");
+                long k = featureOffsets[Count];
+                if (kpLen != k * 2 * KeypointSize || descLen != k * DescriptorDim) throw Bad("feature blobs do not match offsets");
+            }
+        }
+
+        // Stored as float32; report the short decimal that was packed (0.7, not 0.699999988) as Python does.
+        static double Short(float f) { return double.Parse(f.ToString("G7", CultureInfo.InvariantCulture), CultureInfo.InvariantCulture); }
+        int KeypointSize { get { return KeypointDtype == "float16" ? 2 : 4; } }
+        float[] Floats(int start, int n) { var a = new float[n]; Buffer.BlockCopy(buf, start, a, 0, 4 * n); return a; }
+        uint[] UInts(int start, int n) { var a = new uint[n]; Buffer.BlockCopy(buf, start, a, 0, 4 * n); return a; }
+
+        void CheckIndex(int i) { if (i < 0 || i >= Count) throw new ArgumentOutOfRangeException("i", "image index " + i + " out of range"); }
+
+        /// Encoded bytes of stored image i (give them to Imgcodecs.imdecode); raw: width*height gray bytes.
+        public byte[] ImageBytes(int i)
+        {
+            CheckIndex(i);
+            int a = imgStart + (int)imageOffsets[i], n = (int)(imageOffsets[i + 1] - imageOffsets[i]);
+            if (!imageChecked[i])
+            {
+                if (Crc32(buf, a, n) != imageCrc[i]) throw Bad("image " + i + " checksum mismatch");
+                imageChecked[i] = true;
+            }
+            var o = new byte[n];
+            Buffer.BlockCopy(buf, a, o, 0, n);
+            return o;
+        }
+
+        public int KeypointCount(int i) { CheckIndex(i); return HasFeatures ? (int)(featureOffsets[i + 1] - featureOffsets[i]) : 0; }
+
+        void CheckFeatures(int i)
+        {
+            if (!HasFeatures) throw Bad("no precomputed features; re-pack with --features sift");
+            CheckIndex(i);
+            if (featureChecked[i]) return;
+            int k0 = (int)featureOffsets[i], k = KeypointCount(i);
+            uint c = Crc32(buf, kpStart + k0 * 2 * KeypointSize, k * 2 * KeypointSize);
+            c = Crc32(buf, descStart + k0 * DescriptorDim, k * DescriptorDim, c);
+            if (c != featureCrc[i]) throw Bad("features of image " + i + " checksum mismatch");
+            featureChecked[i] = true;
+        }
+
+        /// Descriptors of image i: KeypointCount(i) rows of DescriptorDim uint8 values (CV_8U; convert to CV_32F for BFMatcher NORM_L2).
+        public byte[] Descriptors(int i)
+        {
+            CheckFeatures(i);
+            int k0 = (int)featureOffsets[i], k = KeypointCount(i);
+            var o = new byte[k * DescriptorDim];
+            Buffer.BlockCopy(buf, descStart + k0 * DescriptorDim, o, 0, o.Length);
+            return o;
+        }
+
+        /// Keypoints of image i as (x, y) pairs in stored-image pixels.
+        public float[] Keypoints(int i)
+        {
+            CheckFeatures(i);
+            int k0 = (int)featureOffsets[i], k = KeypointCount(i);
+            var o = new float[2 * k];
+            if (KeypointSize == 4) { Buffer.BlockCopy(buf, kpStart + k0 * 8, o, 0, 8 * k); return o; }
+            for (int j = 0; j < 2 * k; j++)
+            {
+                int a = kpStart + (k0 * 2 + j) * 2;
+                o[j] = HalfToFloat((ushort)(buf[a] | buf[a + 1] << 8));
+            }
+            return o;
+        }
+
+        static float HalfToFloat(ushort h)
+        {
+            int sign = (h >> 15) & 1, exp = (h >> 10) & 0x1F, man = h & 0x3FF;
+            double v = exp == 0 ? man * Math.Pow(2, -24) : exp == 31 ? (man == 0 ? double.PositiveInfinity : double.NaN)
+                : (1 + man / 1024.0) * Math.Pow(2, exp - 15);
+            return (float)(sign == 1 ? -v : v);
+        }
+    }
+}

@@ -1,0 +1,208 @@
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ksapr.datasets import load_dataset
+from ksapr.errors import BundleError
+from ksapr.export.dbpack import PackOptions, pack_dataset
+from ksapr.pose import quat_to_matrix
+from ksapr.runtime.database import open_database
+from ksapr.runtime.features import FeatureOptions
+from ksapr.runtime.retrieval import PoseRetriever
+from ksapr.unity_bridge import bundle as bundle_mod
+from ksapr.unity_bridge.bundle import SCHEMA, SCRIPTS, TEMPLATES, build_bundle, verify_bundle
+from ksapr.unity_bridge.pose_conversion import dataset_to_unity
+
+from synth import make_7scenes, make_pose_onnx
+
+MCS, MONO = shutil.which("mcs"), shutil.which("mono")
+STUBS = __import__("pathlib").Path(__file__).parent / "unity_stubs" / "UnityStubs.cs"
+CHECK = __import__("pathlib").Path(__file__).parent / "csharp" / "KsAprCheck.cs"
+needs_mono = pytest.mark.skipif(not (MCS and MONO), reason="mono-mcs / mono-runtime not installed (.ci/run installs them)")
+
+
+@pytest.fixture(scope="module")
+def packed(tmp_path_factory):
+    root = make_7scenes(tmp_path_factory.mktemp("ds") / "lab", n=6)
+    d = tmp_path_factory.mktemp("u")
+    ds = load_dataset(root)
+    pack_dataset(ds, d / "lab.ksdb", PackOptions(d_th=0.3, progress=False))
+    pack_dataset(ds, d / "lab16.ksdb", PackOptions(d_th=0.3, progress=False, keypoint_dtype="float16",
+                                                    features=FeatureOptions(max_features=300)))
+    with open_database(d / "lab.ksdb") as db:
+        pose = np.concatenate([db.positions[2], db.rotations[2]])
+        frame, axes = db.metadata["pose_frame"], db.metadata["camera_axes"]
+    model = make_pose_onnx(d / "m.onnx", pose, size=(64, 64), pose_frame=frame, camera_axes=axes)
+    return d, model
+
+
+def test_pose_conversion_geometry():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    t = rng.normal(size=(50, 3))
+    s = np.diag([1.0, -1, 1])
+    for axes, fwd in (("opencv", [0, 0, 1]), ("opengl", [0, 0, -1])):
+        p, qu = dataset_to_unity(t, q, axes)
+        assert np.allclose(p, t * [1, -1, 1])
+        ru = quat_to_matrix(np.concatenate([qu[:, 3:], qu[:, :3]], 1))
+        # The camera's viewing direction in the world, seen in Unity's (Y-flipped) world, is Unity's +Z.
+        assert np.allclose(ru @ [0, 0, 1], (s @ quat_to_matrix(q) @ fwd).reshape(50, 3), atol=1e-12)
+        assert np.all(qu[:, 3] >= 0)
+
+
+def test_bundle_layout_manifest_schema_verify(packed, tmp_path):
+    jsonschema = pytest.importorskip("jsonschema")
+    d, model = packed
+    out = tmp_path / "bundle"
+    rep = build_bundle(str(model), str(d / "lab.ksdb"), str(out), zip_=True, warn=lambda s: None)
+    scene = out / "Assets" / "StreamingAssets" / "KSAPR" / "lab"
+    assert (scene / "model.onnx").is_file() and (scene / "database.ksdb").is_file()
+    assert sorted(p.name for p in (out / "Assets" / "KSAPR" / "Scripts").iterdir()) == sorted(SCRIPTS)
+    man = json.loads((scene / "manifest.json").read_text())
+    jsonschema.validate(man, json.loads(SCHEMA.read_text()))
+    assert man["params"] == {"d_th": 0.3, "gamma": 30, "ratio": 0.7} and man["unity"]["compatible"] is True
+    assert man["model"]["preprocess"]["size"] == [64, 64] and man["database"]["n_images"] == 12
+    assert "{{" not in (out / "Assets/KSAPR/Scripts/KsAprLocalizer.cs").read_text()
+    assert rep.zip_path.is_file()
+    r = verify_bundle(str(out))
+    assert r["files"] == len(man["files"]) and r["retrieved_for_it"] == 2
+
+    (out / "Assets/KSAPR/Scripts/KsAprRetrieval.cs").write_text("// tampered\n")
+    with pytest.raises(BundleError, match="KsAprRetrieval.cs: .*bytes|KsAprRetrieval.cs: sha256"):
+        verify_bundle(str(out))
+
+
+def test_verify_cli_exit_2_and_manifest_mismatch(packed, tmp_path):
+    d, model = packed
+    out = tmp_path / "b"
+    build_bundle(str(model), str(d / "lab.ksdb"), str(out), warn=lambda s: None)
+    mp = out / "Assets/StreamingAssets/KSAPR/lab/manifest.json"
+    man = json.loads(mp.read_text())
+    man["params"]["gamma"] = 99
+    mp.write_text(json.dumps(man))
+    r = subprocess.run([sys.executable, "-m", "ksapr.export.cli", "unity", "--verify", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "manifest 'params' does not match" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_interrupted_export_leaves_nothing(packed, tmp_path, monkeypatch):
+    d, model = packed
+    out = tmp_path / "half"
+
+    def boom(name, values):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bundle_mod, "render_script", boom)
+    with pytest.raises(KeyboardInterrupt):
+        build_bundle(str(model), str(d / "lab.ksdb"), str(out), warn=lambda s: None)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_lint_failure_warns_and_is_recorded(packed, tmp_path):
+    import onnx
+    from onnx import helper
+
+    d, model = packed
+    m = onnx.load(str(model))
+    # Det (which onnxruntime runs) is not in Sentis' operator list; its result feeds the pose as + 0·det.
+    m.graph.initializer.append(helper.make_tensor("mat2", onnx.TensorProto.FLOAT, [2, 2], [1.0, 2.0, 3.0, 4.0]))
+    m.graph.node.append(helper.make_node("Det", ["mat2"], ["det"]))
+    m.graph.node.append(helper.make_node("Mul", ["det", "zero"], ["det0"]))
+    pose_out = m.graph.output[0].name
+    for n in m.graph.node:
+        for i, o in enumerate(n.output):
+            if o == pose_out:
+                n.output[i] = "pose_raw"
+    m.graph.node.append(helper.make_node("Add", ["pose_raw", "det0"], [pose_out]))
+    bad = tmp_path / "bad.onnx"
+    onnx.save(m, str(bad))
+    warnings = []
+    rep = build_bundle(str(bad), str(d / "lab.ksdb"), str(tmp_path / "b"), warn=warnings.append)
+    assert warnings and "WARNING" in warnings[0] and "Det" in warnings[0]
+    man = json.loads((tmp_path / "b/Assets/StreamingAssets/KSAPR/lab/manifest.json").read_text())
+    assert man["unity"]["compatible"] is False and "Det" in man["unity"]["unsupported_ops"]
+    assert not rep.unity_compatible
+
+
+@needs_mono
+def test_csharp_scripts_compile_against_unity_stubs(packed, tmp_path):
+    d, model = packed
+    out = tmp_path / "b"
+    build_bundle(str(model), str(d / "lab.ksdb"), str(out), warn=lambda s: None)
+    r = subprocess.run([MCS, "-target:library", f"-out:{tmp_path / 'stubs.dll'}", str(STUBS)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    scripts = [str(out / "Assets/KSAPR/Scripts" / s) for s in SCRIPTS]
+    r = subprocess.run([MCS, "-target:library", "-warnaserror+", "-nowarn:162", "-define:UNITY_5_3_OR_NEWER",
+                        f"-r:{tmp_path / 'stubs.dll'}", f"-out:{tmp_path / 'ksapr.dll'}", *scripts],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def run_check(tmp_path, db, queries):
+    exe = tmp_path / "check.exe"
+    if not exe.exists():
+        src = [str(TEMPLATES / s) for s in ("KsAprDatabase.cs", "KsAprRetrieval.cs", "PoseConversion.cs")]
+        r = subprocess.run([MCS, f"-out:{exe}", str(CHECK), *src], capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+    qf = tmp_path / "q.txt"
+    qf.write_text("".join(" ".join(repr(float(v)) for v in row) + "\n" for row in queries))
+    r = subprocess.run([MONO, str(exe), str(db), str(qf)], capture_output=True, text=True)
+    return r.returncode, r.stdout
+
+
+@needs_mono
+@pytest.mark.parametrize("dbname", ["lab.ksdb", "lab16.ksdb"])
+def test_csharp_reader_retrieval_conversion_match_python(packed, tmp_path, dbname):
+    d, _ = packed
+    rng = np.random.default_rng(1)
+    with open_database(d / dbname) as db:
+        pos, rot = np.array(db.positions), np.array(db.rotations)
+        q = np.concatenate([pos[rng.integers(0, db.n, 40)] + rng.normal(scale=0.2, size=(40, 3)),
+                            rot[rng.integers(0, db.n, 40)] + rng.normal(scale=0.3, size=(40, 4))], 1)
+        q[::7, :3] += 3.0  # some queries retrieve nothing
+        rc, outp = run_check(tmp_path, d / dbname, q)
+        assert rc == 0, outp
+        cs = json.loads(outp)
+        assert cs["names"] == db.names and cs["count"] == db.n
+        assert np.array_equal(np.array(cs["positions"], np.float32), pos.ravel())  # bit-exact
+        assert np.array_equal(np.array(cs["rotations"], np.float32), rot.ravel())
+        assert (cs["d_th"], cs["gamma"], cs["ratio"]) == (db.params.d_th, db.params.gamma, db.params.ratio)
+        want = PoseRetriever(pos, rot, db.params.d_th).query_batch(q[:, :3], q[:, 3:])
+        assert cs["retrieved"] == want.tolist() and -1 in want and (want >= 0).any()
+        assert cs["image_bytes"] == [len(db.image_bytes(i)) for i in range(db.n)]
+        assert cs["descriptor_sums"] == [int(db.features(i)[1].sum(dtype=np.int64)) for i in range(db.n)]
+        assert np.array_equal(np.array(cs["keypoints0"], np.float32), db.features(0)[0].astype(np.float32).ravel())
+        p, qu = dataset_to_unity(pos.astype(np.float64), rot.astype(np.float64), db.metadata["camera_axes"])
+        gp = np.array([u[0] for u in cs["unity"]])
+        gq = np.array([u[1] for u in cs["unity"]])
+        assert np.abs(gp - p).max() <= 1e-6 and np.abs(gq - qu).max() <= 1e-6
+
+
+@needs_mono
+def test_csharp_reader_rejects_corrupt_file(packed, tmp_path):
+    d, _ = packed
+    data = bytearray((d / "lab.ksdb").read_bytes())
+    data[100] ^= 0xFF
+    (tmp_path / "c.ksdb").write_bytes(data)
+    rc, outp = run_check(tmp_path, tmp_path / "c.ksdb", [[0, 0, 0, 1, 0, 0, 0]])
+    assert rc == 3 and "error" in json.loads(outp)
+    (tmp_path / "t.ksdb").write_bytes(bytes(data[:2000]))
+    rc, outp = run_check(tmp_path, tmp_path / "t.ksdb", [[0, 0, 0, 1, 0, 0, 0]])
+    assert rc == 3
+
+
+def test_fox_posenet_bundle(shared_data, tmp_path):
+    pytest.importorskip("torch")
+    from ksapr.export.cli import main as export_main
+
+    ds = load_dataset(shared_data / "fox")
+    pack_dataset(ds, tmp_path / "fox.ksdb", PackOptions(d_th=1.0, progress=False))
+    assert export_main(["model", "posenet-resnet34", "--weights", "random", "--out", str(tmp_path / "pn.onnx"),
+                        "--camera-axes", "opengl", "--pose-frame", ds.pose_frame, "--json"]) == 0
+    build_bundle(str(tmp_path / "pn.onnx"), str(tmp_path / "fox.ksdb"), str(tmp_path / "b"), warn=lambda s: None)
+    assert verify_bundle(str(tmp_path / "b"))["unity_compatible"] is True
