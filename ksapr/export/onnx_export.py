@@ -51,16 +51,21 @@ class ArchSpec:
         if self.name == "dfnet":
             from ksapr.export.models.dfnet import DFNet
             return DFNet(), None
+        if self.name == "ksapr-tiny":
+            from ksapr.export.models.tiny import TinyAPR
+            return TinyAPR(), None
         from ksapr.export.models.mstransformer import EMSTransPoseNet
         return EMSTransPoseNet(dataset, scene_index), (lambda y: y[0])
 
     def default_input_size(self, dataset: str) -> tuple[int, int]:
+        if self.name == "ksapr-tiny":
+            return 96, 128
         if self.name == "dfnet":
             return (240, 320) if dataset == "7scenes" else (240, 427)
         return 224, 224
 
     def preprocess(self, size: tuple[int, int]) -> PreprocessRule:
-        if self.name == "dfnet":
+        if self.name in ("dfnet", "ksapr-tiny"):
             return PreprocessRule("resize", size)
         return PreprocessRule("resize_short_center_crop", size, short_side=round(max(size) * 256 / 224))
 
@@ -79,6 +84,7 @@ ARCHS = {
     "dfnet": ArchSpec("dfnet", "matrix3x4", False, "DFNet / DFNet_dm (ActiveVisionLab/DFNet), VGG-16"),
     "ms-transformer": ArchSpec("ms-transformer", "xyzq", True,
                                "EMS-TransPoseNet (yolish/multi-scene-pose-transformer), EfficientNet-B0"),
+    "ksapr-tiny": ArchSpec("ksapr-tiny", "xyzq", False, "small CNN APR trained by ksapr-demo (ksapr.export.models.tiny)"),
 }
 
 
@@ -333,7 +339,8 @@ def build_canonical(o: ExportOptions):
             raise ModelExportError(f"{o.frame_stats}: cannot read pose_avg_stats ({e})") from None
         if stats.shape not in ((3, 4), (4, 4)) or not np.all(np.isfinite(stats)):
             raise ModelExportError(f"{o.frame_stats}: expected a 3x4 or 4x4 matrix, got shape {stats.shape}")
-    qc = o.quat_convention or ("w2c" if (o.dataset == "cambridge" and output != "matrix3x4" and not custom) else "c2w")
+    qc = o.quat_convention or ("w2c" if (o.dataset == "cambridge" and o.arch in ("posenet-resnet34", "ms-transformer"))
+                               else "c2w")
     if qc not in ("c2w", "w2c"):
         raise ModelExportError(f"--quat-convention must be c2w or w2c, got {qc!r}")
     mean, std = IMAGENET if normalize else (None, None)

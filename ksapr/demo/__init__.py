@@ -1,0 +1,1 @@
+"""``ksapr-demo``: the whole kit end to end on a procedural indoor scene it renders itself."""
