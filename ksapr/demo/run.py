@@ -184,7 +184,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
         if g is None:
             continue
         keep = [r for r in fast if r.matches is not None and r.matches >= g]
-        acc = summarize(keep, te.poses)["kept"] if keep else None
+        acc = summarize(keep, te.poses)["all"] if keep else None
         gamma_sweep.append({"gamma": label, "value": float(g), "keyframe_ratio": len(keep) / len(fast),
                             "median_t": acc["median_t"] if acc else None, "median_r": acc["median_r"] if acc else None,
                             "medium": acc["medium"] if acc else None})
