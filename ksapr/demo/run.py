@@ -32,8 +32,8 @@ class DemoConfig:
 
 
 DEMO_CONFIGS = {
-    "default": DemoConfig(train_frames=150, test_frames=60, train_seconds=110, max_epochs=120),
-    "quick": DemoConfig(train_frames=60, test_frames=24, train_seconds=25, max_epochs=40, calibration_pairs=80,
+    "default": DemoConfig(train_frames=150, test_frames=60, train_seconds=115, max_epochs=40),
+    "quick": DemoConfig(train_frames=60, test_frames=24, train_seconds=30, max_epochs=20, calibration_pairs=80,
                         bench_frames=3),
 }
 
@@ -75,7 +75,6 @@ def trajectories(cfg: DemoConfig, seed: int):
 
 
 def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = True, log=print) -> dict:
-    import cv2
     from tqdm import tqdm
 
     from ksapr.datasets import load_dataset
@@ -178,7 +177,6 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     # percentiles of the far-pair distribution.
     gamma_sweep = []
     cal = pack.calibration or {}
-    gi = te.poses.index()
     for label, g in (("calibrated (max)", pack.gamma), ("p99", cal.get("p99")), ("p90", cal.get("p90")),
                      ("p50", cal.get("p50"))):
         if g is None:

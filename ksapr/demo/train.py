@@ -18,8 +18,9 @@ def load_images(paths, size=(96, 128)) -> np.ndarray:
 
 def train_apr(images: np.ndarray, t: np.ndarray, q: np.ndarray, seconds: float = 100.0, max_epochs: int = 200,
               seed: int = 0, beta: float = 2.0, progress: bool = True):
-    """AdamW on L1(position) + β·L1(unit quaternion), light colour jitter, cosine learning rate over the
-    epochs that fit in ``seconds`` (planned from the first epoch's duration, at most ``max_epochs``)."""
+    """AdamW on L1(position) + β·L1(unit quaternion), light colour jitter, cosine learning rate over
+    ``max_epochs`` (seeded, so a run is repeatable); ``seconds`` is a safety cap that stops early on a
+    slow machine (the summary reports the epochs done)."""
     import torch
 
     from ksapr.export.models.tiny import TinyAPR
@@ -39,9 +40,9 @@ def train_apr(images: np.ndarray, t: np.ndarray, q: np.ndarray, seconds: float =
     n, bs = len(x), 32
     t0 = time.perf_counter()
     bar = tqdm(total=max_epochs, desc="training APR", unit="epoch", disable=not progress, leave=False)
-    epochs, loss_v, planned = 0, float("nan"), max_epochs
+    epochs, loss_v = 0, float("nan")
     base_lr = opt.param_groups[0]["lr"]
-    while epochs < planned:
+    while epochs < max_epochs and time.perf_counter() - t0 < seconds:
         net.train()
         perm = torch.from_numpy(rng.permutation(n))
         losses = []
@@ -59,11 +60,8 @@ def train_apr(images: np.ndarray, t: np.ndarray, q: np.ndarray, seconds: float =
             opt.step()
             losses.append(loss.item())
         epochs += 1
-        if epochs == 1:  # plan the epochs that fit the time budget, then anneal the rate over them (cosine)
-            planned = max(1, min(max_epochs, int(seconds / (time.perf_counter() - t0))))
-            bar.total = planned
-        for g in opt.param_groups:
-            g["lr"] = base_lr * 0.5 * (1 + np.cos(np.pi * min(1.0, epochs / planned)))
+        for g in opt.param_groups:  # cosine annealing over the planned epochs
+            g["lr"] = base_lr * 0.5 * (1 + np.cos(np.pi * epochs / max_epochs))
         loss_v = float(np.mean(losses))
         bar.update()
         bar.set_postfix(loss=f"{loss_v:.3f}")

@@ -29,7 +29,7 @@ def count_flops(path) -> float:
             w = ins[1]
             total += 2.0 * np.prod(outs[0]) * np.prod(w[1:])  # per output element: Cin/groups·kh·kw MACs
         elif n.op_type == "Gemm" and ins[0] and ins[1]:
-            a, b = ins[0], ins[1]
+            a = ins[0]
             trans_a = next((at.i for at in n.attribute if at.name == "transA"), 0)
             k = a[0] if trans_a else a[1]
             total += 2.0 * np.prod(outs[0]) * k if outs[0] and all(outs[0]) else 0.0

@@ -5,7 +5,6 @@ import argparse
 import sys
 
 from ksapr.cli_util import cli_entry, dumps
-from ksapr.errors import KsaprError
 
 
 def _add_db(sub):

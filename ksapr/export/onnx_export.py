@@ -8,7 +8,6 @@ images, the Sentis op lint, optional int8 / fp16 / ORT-format variants, and a su
 """
 from __future__ import annotations
 
-import hashlib
 import importlib
 import json
 import os
@@ -28,6 +27,7 @@ from ksapr import __version__
 from ksapr.datasets import NATIVE_FRAMES
 from ksapr.errors import ModelExportError
 from ksapr.export.unity_lint import lint_model
+from ksapr.io import sha256_file
 from ksapr.pose import rotation_error_deg
 from ksapr.runtime.apr import META_PREFIX, PreprocessRule
 
@@ -280,14 +280,6 @@ def _deviation(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return dt, dr
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _n_ops(model) -> int:
     return len(model.graph.node)
 
@@ -359,7 +351,7 @@ def build_canonical(o: ExportOptions):
         "quat_convention": "c2w" if qc == "c2w" else "c2w (network predicts w2c; conjugated in-graph)",
         "output": "pose [N,7]: x y z qw qx qy qz, unit quaternion, camera-to-world",
         "version": __version__,
-        "checkpoint_sha256": "random" if o.weights == "random" else _sha256(o.weights),
+        "checkpoint_sha256": "random" if o.weights == "random" else sha256_file(o.weights),
         "weights_seed": str(o.seed) if o.weights == "random" else "",
     }
     return model, meta, size, rule

@@ -8,13 +8,11 @@ Layout::
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
 import shutil
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,21 +21,13 @@ import numpy as np
 
 from ksapr import __version__
 from ksapr.errors import BundleError, KsaprError
-from ksapr.io import atomic_dir, atomic_path, atomic_write_text
+from ksapr.io import atomic_dir, atomic_path, sha256_file as sha256
 
 HERE = Path(__file__).parent
 TEMPLATES = HERE / "templates"
 SCHEMA = HERE / "manifest.schema.json"
 SCRIPTS = ("KsAprDatabase.cs", "KsAprRetrieval.cs", "PoseConversion.cs", "KsAprLocalizer.cs")
 MANIFEST_VERSION = 1
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _scene_name(s: str) -> str:
