@@ -194,3 +194,24 @@ def test_fox_photos(shared_data, tmp_path, capsys):
             ratios[mode, case] = json.loads(capsys.readouterr().out)["keyframe_ratio"]
     assert ratios["paper", "gt"] == ratios["fast", "gt"] == 1.0
     assert ratios["paper", "disp"] == ratios["fast", "disp"] < 0.5
+
+
+def test_ksapr_run_ctrl_c_keeps_what_was_written(scene, tmp_path, monkeypatch, capsys):
+    root, db, gt, _, _ = scene
+    from ksapr.runtime import selector as sel_mod
+
+    real = sel_mod.KeyframeSelector.process_file
+    calls = {"n": 0}
+
+    def flaky(self, path, name=None):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, path, name)
+
+    monkeypatch.setattr(sel_mod.KeyframeSelector, "process_file", flaky)
+    out = tmp_path / "r.jsonl"
+    rc = run_main(["--db", str(db), "--pred", str(gt), "--image-root", str(root), "--out", str(out), "--json"])
+    assert rc == 130
+    assert len(out.read_text().splitlines()) == 2 and json.loads(capsys.readouterr().out)["interrupted"] is True
+    assert not list(tmp_path.glob(".r.jsonl*"))

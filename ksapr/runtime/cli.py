@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -151,10 +152,12 @@ def run_main(argv=None) -> int:
                            allow_convention_mismatch=a.allow_convention_mismatch)
     results = []
     interrupted = False
-    with KeyframeSelector(opts) as sel:
-        out_ctx = atomic_path(a.out) if a.out else None
-        tmp = out_ctx.__enter__() if out_ctx else None
-        fh = open(tmp, "w") if tmp else None
+    with contextlib.ExitStack() as stack:
+        sel = stack.enter_context(KeyframeSelector(opts))
+        # The JSON lines go to a temp file renamed into place at the end — also after Ctrl-C.
+        fh = open(stack.enter_context(atomic_path(a.out)), "w") if a.out else None
+        if fh:
+            stack.callback(fh.close)  # runs before the rename
         try:
             for name, path in tqdm(frames, desc=f"ksapr-run {a.mode}", unit="frame", disable=a.quiet or a.json):
                 r = sel.process_file(path, name)
@@ -163,10 +166,6 @@ def run_main(argv=None) -> int:
                     fh.write(json.dumps(r.to_dict()) + "\n")
         except KeyboardInterrupt:
             interrupted = True  # keep what was written
-        finally:
-            if fh:
-                fh.close()
-                out_ctx.__exit__(None, None, None)
     if a.kept:
         kept = [r for r in results if r.keyframe]
         write_poses(a.kept, PoseSet([r.name for r in kept], [r.t for r in kept], [r.q for r in kept], a.kept))

@@ -220,12 +220,13 @@ class PoseRetriever:
         if self.n == 0 or len(t) == 0:
             return out
         start, end = self._ranges(self._cells(t) if self._grid else t)
-        cnt = (end - start).sum(1)
-        # Chunk the queries so the candidate arrays stay bounded in memory.
-        bounds = np.searchsorted(np.cumsum(cnt), np.arange(_CHUNK_CANDIDATES, cnt.sum() + 1, _CHUNK_CANDIDATES))
-        edges = np.unique(np.concatenate([[0], bounds + 1, [len(t)]]).clip(0, len(t)))
-        for a, b in zip(edges[:-1], edges[1:]):
+        csum = np.cumsum((end - start).sum(1))
+        a = 0
+        while a < len(t):  # chunks of queries with at most ~_CHUNK_CANDIDATES candidates (bounded memory)
+            done = int(csum[a - 1]) if a else 0
+            b = max(a + 1, int(np.searchsorted(csum, done + _CHUNK_CANDIDATES, "right")))
             self._select(t[a:b], qn[a:b], start[a:b], end[a:b], out[a:b])
+            a = b
         return out
 
     def _select(self, t, qn, start, end, out) -> None:
