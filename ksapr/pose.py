@@ -183,6 +183,3 @@ class Pose:
 
     def __matmul__(self, other: "Pose") -> "Pose":
         return Pose.from_matrix(self.matrix() @ other.matrix())
-
-    def as_list(self) -> list[float]:
-        return [float(v) for v in (*self.t, *self.q)]

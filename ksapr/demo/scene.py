@@ -13,7 +13,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ksapr.pose import matrix_to_quat, pose_to_matrix
 
 NEAR = 0.05
 
@@ -214,11 +213,3 @@ def write_7scenes(root: Path, sequences: dict[int, list[np.ndarray]], train: lis
             np.savetxt(d / f"frame-{i:06d}.pose.txt", m, fmt="%.9f")
             if progress:
                 progress()
-
-
-def pose_tq(m):
-    t, q = m[:3, 3], matrix_to_quat(m[:3, :3])
-    return t, q
-
-
-__all__ = ["Room", "Camera", "make_room", "changed_room", "render", "look_at", "write_7scenes", "pose_to_matrix"]

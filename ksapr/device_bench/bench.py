@@ -25,6 +25,8 @@ from ksapr.runtime.features import FeatureExtractor, FeatureOptions
 from ksapr.runtime.matching import BFMatcher, GemmMatcher
 from ksapr.runtime.retrieval import PoseRetriever
 from ksapr.runtime.selector import STAGES, KeyframeSelector, SelectorOptions
+from ksapr.runtime.summary import stats, timing_stats
+from ksapr.timing import interleaved_ms
 
 #: The paper's figures (ms).  PC: SIFT 8–10, match 1–2, retrieval 1–2 (1 220 images).  iPhone 14 Pro
 #: Max, Unity + OpenCVforUnity, PoseNet-ResNet34 in ONNX: APR 39.5, SIFT 36, match 4, retrieval < 1.
@@ -47,14 +49,6 @@ class BenchOptions:
     sweep: bool = False
     progress: bool = True
     thread_splits: dict | None = None  # mode → (ort, cv) override
-
-
-def _stats(v) -> dict:
-    v = np.asarray(v, dtype=np.float64)
-    if len(v) == 0:
-        return {}
-    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "p99": float(np.percentile(v, 99)),
-            "min": float(v.min()), "max": float(v.max()), "n": int(len(v))}
 
 
 def cpu_model() -> str:
@@ -143,8 +137,7 @@ def run_bench(o: BenchOptions) -> dict:
         s.close()
     out = {"stages": {}, "end_to_end": {}, "reasons": {}, "threads": {}}
     for m, rs in results.items():
-        out["stages"][m] = {st: _stats([r.timings[st] for r in rs if st in r.timings]) for st in STAGES}
-        out["stages"][m] = {k: v for k, v in out["stages"][m].items() if v}
+        out["stages"][m] = timing_stats(rs, STAGES, (90, 99), spread=True)
         tot = out["stages"][m]["total"]["median"]
         out["end_to_end"][m] = {"median": tot, "fps": 1e3 / tot if tot else None}
         out["reasons"][m] = {r: sum(x.reason == r for x in rs) for r in sorted({x.reason for x in rs})}
@@ -157,7 +150,7 @@ def run_bench(o: BenchOptions) -> dict:
     out["decisions_agree"] = same
     if apr_alone:
         base = float(np.median(apr_alone))
-        out["apr_alone"] = _stats(apr_alone)
+        out["apr_alone"] = stats(apr_alone, (90, 99), spread=True)
         out["added_latency"] = {m: out["end_to_end"][m]["median"] - base for m in results}
         if {"paper", "fast"} <= set(results) and out["added_latency"]["paper"] > 0:
             out["added_latency_ratio"] = out["added_latency"]["fast"] / out["added_latency"]["paper"]
@@ -211,13 +204,7 @@ def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
         if p.is_file():
             variants[v] = str(p)
     sessions = {k: OnnxApr(p, threads) for k, p in variants.items()}
-    times: dict = {k: [] for k in sessions}
-    for s in sessions.values():
-        s.infer(x)
-    for _ in range(15):
-        for k, s in sessions.items():
-            times[k].append(_time(lambda: s.infer(x)))
-    med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
+    med = interleaved_ms({k: (lambda s=s: s.infer(x)) for k, s in sessions.items()}, 15)
     d["model"]["variants_ms"] = med
     d["model"]["variants_over_fp32"] = {k: v / med["fp32"] for k, v in med.items()}
     try:
@@ -234,13 +221,9 @@ def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
             torch.set_num_threads(threads)
             xt = torch.from_numpy(x)
             with torch.no_grad():
-                tm(xt)
-                tt, to = [], []
-                for _ in range(10):
-                    tt.append(_time(lambda: tm(xt)))
-                    to.append(_time(lambda: sessions["fp32"].infer(x)))
-            d["model"]["torch_eager_ms"] = 1e3 * float(np.median(tt))
-            d["model"]["ort_over_torch"] = float(np.median(to) / np.median(tt))
+                ms = interleaved_ms({"torch": lambda: tm(xt), "ort": lambda: sessions["fp32"].infer(x)}, 10)
+            d["model"]["torch_eager_ms"] = ms["torch"]
+            d["model"]["ort_over_torch"] = ms["ort"] / ms["torch"]
     except ImportError:
         d["model"]["torch_eager_ms"] = None
     d["apr_gflops"] = flops / 1e9 / (med["fp32"] / 1e3)

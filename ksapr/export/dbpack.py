@@ -15,6 +15,7 @@ from tqdm import tqdm
 from ksapr.errors import DatasetError, KsaprError
 from ksapr.datasets import Dataset
 from ksapr.export.ksdb_writer import DatabaseContent, write_database
+from ksapr.runtime.database import decode_stored_image
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions, preprocess
 from ksapr.runtime.matching import count_good_matches_gemm
 
@@ -89,12 +90,6 @@ def encode_image(gray: np.ndarray, encoding: str, quality: int) -> bytes:
     return buf.tobytes()
 
 
-def decode_image(blob: bytes, encoding: str, size: tuple[int, int]) -> np.ndarray:
-    if encoding == "raw":
-        return np.frombuffer(blob, dtype=np.uint8).reshape(size[1], size[0])
-    return cv2.imdecode(np.frombuffer(blob, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
-
-
 _EXTRACTOR = None
 
 
@@ -112,7 +107,7 @@ def _process(job):
     if _EXTRACTOR is None or _EXTRACTOR.opts != opts.features:
         _EXTRACTOR = FeatureExtractor(opts.features)
     # Features of the image *as stored*, so re-extraction at run time sees identical descriptors.
-    kp, desc = _EXTRACTOR(decode_image(blob, opts.encoding, (gray.shape[1], gray.shape[0])))
+    kp, desc = _EXTRACTOR(decode_stored_image(blob, opts.encoding, (gray.shape[1], gray.shape[0])))
     return blob, kp, desc
 
 
@@ -166,7 +161,7 @@ def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> Pack
         else:
             ex = FeatureExtractor(opts.image)
             size = (opts.image.crop, opts.image.crop)
-            descs = [ex(decode_image(b, opts.encoding, size))[1] for b in blobs]
+            descs = [ex(decode_stored_image(b, opts.encoding, size))[1] for b in blobs]
         calib = calibrate_gamma(ds.poses.t, descs, opts.d_th, opts.ratio, opts.calibration_pairs, opts.seed)
         if opts.gamma is None and calib.get("suggested_gamma") is not None:
             gamma = calib["suggested_gamma"]

@@ -15,7 +15,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,10 +23,11 @@ import cv2
 import numpy as np
 
 from ksapr import __version__
-from ksapr.datasets import NATIVE_FRAMES
+from ksapr.datasets import IMAGE_EXTS, NATIVE_FRAMES
 from ksapr.errors import ModelExportError
 from ksapr.export.unity_lint import lint_model
 from ksapr.io import sha256_file
+from ksapr.timing import interleaved_ms
 from ksapr.pose import rotation_error_deg
 from ksapr.runtime.apr import META_PREFIX, PreprocessRule
 
@@ -246,7 +246,7 @@ def image_files(folder: str | None) -> list[str]:
     d = Path(folder)
     if not d.is_dir():
         raise ModelExportError(f"{d}: image folder does not exist")
-    return sorted(str(p) for p in d.rglob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".bmp"))
+    return sorted(str(p) for p in d.rglob("*") if p.suffix.lower() in IMAGE_EXTS)
 
 
 # -- helpers -------------------------------------------------------------------------------------
@@ -258,20 +258,6 @@ def _session(path: str, threads: int):
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
     return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-
-
-def interleaved_ms(fns: dict, runs: int) -> dict:
-    """Median ms of each callable, timed A B A B … so machine drift hits all of them alike."""
-    for f in fns.values():
-        f()
-        f()
-    ts: dict = {k: [] for k in fns}
-    for _ in range(runs):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            ts[k].append(1e3 * (time.perf_counter() - t0))
-    return {k: float(np.median(v)) for k, v in ts.items()}
 
 
 def _deviation(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:

@@ -72,9 +72,6 @@ def eval_main(argv=None) -> int:
 # ---------------------------------------------------------------------------------------------
 # ksapr-run
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
-
-
 def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ksapr-run", description="Run the KS-APR keyframe selector over frames.")
     p.add_argument("--db", required=True, help="database .ksdb")
@@ -118,6 +115,8 @@ def _frames(a) -> tuple[list[tuple[str, Path]], PoseSet | None]:
         frames = list(zip(ds.names, ds.paths))
         gt = gt or ds.poses
     else:
+        from ksapr.datasets import IMAGE_EXTS
+
         root = Path(a.image_root)
         if not root.is_dir():
             raise KsaprError(f"{root}: image root does not exist")

@@ -50,6 +50,18 @@ DATABASE_FIELDS = [
 ]
 
 
+def decode_stored_image(blob, encoding: str, size: tuple[int, int]) -> np.ndarray | None:
+    """Stored bytes → uint8 gray ``(height, width)``, or None if they do not decode to that size."""
+    import cv2
+
+    w, h = size
+    buf = np.frombuffer(blob, dtype=np.uint8)
+    if encoding == "raw":
+        return buf.reshape(h, w) if len(buf) == w * h else None
+    img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    return img if img is not None and img.shape == (h, w) else None
+
+
 def _fail(msg: str, path) -> DatabaseFormatError:
     return DatabaseFormatError(f"{path}: {msg}")
 
@@ -316,17 +328,10 @@ class Database:
 
     def image(self, i: int) -> np.ndarray:
         """Decoded uint8 grayscale image ``(height, width)``."""
-        import cv2
-
-        blob = self.image_bytes(i)
-        w, h = self.image_size
-        if self.encoding == "raw":
-            if len(blob) != w * h:
-                raise _fail(f"raw image {i} has {len(blob)} bytes, expected {w * h}", self.path)
-            return np.frombuffer(blob, dtype=np.uint8).reshape(h, w)
-        img = cv2.imdecode(np.frombuffer(blob, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
-        if img is None or img.shape != (h, w):
-            raise _fail(f"image {i} does not decode to a {w}x{h} grayscale image", self.path)
+        img = decode_stored_image(self.image_bytes(i), self.encoding, self.image_size)
+        if img is None:
+            w, h = self.image_size
+            raise _fail(f"image {i} does not decode to a {w}x{h} {self.encoding} grayscale image", self.path)
         return img
 
     def features(self, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -53,7 +53,7 @@ class BFMatcher:
                 out[pair[0].queryIdx] = True
         return out
 
-    def count(self, query, train, ratio: float) -> int:
+    def count(self, query, train, ratio: float, key=None) -> int:
         return int(self.mask(query, train, ratio).sum())
 
 
@@ -94,6 +94,7 @@ class GemmMatcher:
         self.threads = threads
         self._sess = None
         self._lock = threading.Lock()
+        self._prepared: dict = {}  # key → (bt, bb) of a train set seen before (e.g. a database image)
 
     def _session(self):
         if self._sess is None:
@@ -107,17 +108,31 @@ class GemmMatcher:
             self._sess = ort.InferenceSession(_nearest_two_graph(), so, providers=["CPUExecutionProvider"])
         return self._sess
 
-    def nearest_two_sq(self, query: np.ndarray, train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Exact smallest and second-smallest squared L2 distances (int64) of each query row."""
+    def _train_side(self, b: np.ndarray, key):
+        """(B as int8 b − 128, transposed; ‖b‖² as int32 [1, M]), cached by ``key`` when given."""
+        hit = self._prepared.get(key) if key is not None else None
+        if hit is None:
+            hit = (np.ascontiguousarray((b.T.astype(np.int16) - 128).astype(np.int8)),
+                   np.einsum("ij,ij->i", b.astype(np.int32), b.astype(np.int32))[None, :])
+            if key is not None:
+                if len(self._prepared) >= 256:
+                    self._prepared.clear()
+                self._prepared[key] = hit
+        return hit
+
+    def nearest_two_sq(self, query: np.ndarray, train: np.ndarray, key=None) -> tuple[np.ndarray, np.ndarray]:
+        """Exact smallest and second-smallest squared L2 distances (int64) of each query row.
+
+        ``key`` names a train set that recurs (a database image index): its prepared form is reused."""
         a = np.ascontiguousarray(query, dtype=np.uint8)
         b = np.ascontiguousarray(train, dtype=np.uint8)
         aa = np.einsum("ij,ij->i", a.astype(np.int32), a.astype(np.int32)).astype(np.int64)
-        bb = np.einsum("ij,ij->i", b.astype(np.int32), b.astype(np.int32))
         if self.backend == "ort":
             with self._lock:
-                bt = np.ascontiguousarray((b.T.astype(np.int16) - 128).astype(np.int8))
-                top, _ = self._session().run(None, {"a": a, "bt": bt, "bb": bb[None, :]})
+                bt, bb = self._train_side(b, key)
+                top, _ = self._session().run(None, {"a": a, "bt": bt, "bb": bb})
             return aa - top[:, 0], aa - top[:, 1]
+        bb = np.einsum("ij,ij->i", b.astype(np.int32), b.astype(np.int32))
         d = (np.float32(-2.0) * (a.astype(np.float32) @ b.astype(np.float32).T)) + bb.astype(np.float32)[None]
         j = np.argmin(d, axis=1)
         rows = np.arange(len(a))
@@ -125,15 +140,15 @@ class GemmMatcher:
         d[rows, j] = np.inf
         return aa + best.astype(np.int64), aa + d.min(axis=1).astype(np.int64)
 
-    def mask(self, query: np.ndarray, train: np.ndarray, ratio: float) -> np.ndarray:
+    def mask(self, query: np.ndarray, train: np.ndarray, ratio: float, key=None) -> np.ndarray:
         if _empty(query, train):
             return np.zeros(len(query), dtype=bool)
         _check_uint8_range(query, train)
-        b2, s2 = self.nearest_two_sq(query, train)
+        b2, s2 = self.nearest_two_sq(query, train, key)
         return _ratio(b2, s2, ratio)
 
-    def count(self, query, train, ratio: float) -> int:
-        return int(self.mask(query, train, ratio).sum())
+    def count(self, query, train, ratio: float, key=None) -> int:
+        return int(self.mask(query, train, ratio, key).sum())
 
 
 def _check_uint8_range(*arrays):
@@ -152,10 +167,3 @@ def count_good_matches_gemm(query, train, ratio: float) -> int:
         _DEFAULT_GEMM = GemmMatcher()
     return _DEFAULT_GEMM.count(query, train, ratio)
 
-
-def make_matcher(name: str, threads: int | None = None):
-    if name == "bf":
-        return BFMatcher()
-    if name == "gemm":
-        return GemmMatcher(threads)
-    raise KsaprError(f"unknown matcher {name!r}; choose bf or gemm")

@@ -10,18 +10,22 @@ from ksapr.posefile import PoseSet
 from ksapr.runtime.selector import REASONS, STAGES, FrameResult
 
 
-def timing_stats(results: list[FrameResult], stages=STAGES, percentiles=(90,)) -> dict:
-    """{stage: {"median", "p90", ..., "n"}} over the frames in which the stage ran."""
-    out = {}
-    for s in stages:
-        v = np.array([r.timings[s] for r in results if s in r.timings])
-        if len(v) == 0:
-            continue
-        d = {"median": float(np.median(v)), "n": int(len(v))}
-        for p in percentiles:
-            d[f"p{p}"] = float(np.percentile(v, p))
-        out[s] = d
-    return out
+def stats(values, percentiles=(90,), spread: bool = False) -> dict:
+    """{"median", "p<k>"…, "n"} (+ "min", "max" with ``spread``) of a sample; {} when it is empty."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        return {}
+    d = {"median": float(np.median(v)), "n": int(len(v))}
+    d.update({f"p{p}": float(np.percentile(v, p)) for p in percentiles})
+    if spread:
+        d.update(min=float(v.min()), max=float(v.max()))
+    return d
+
+
+def timing_stats(results: list[FrameResult], stages=STAGES, percentiles=(90,), spread: bool = False) -> dict:
+    """{stage: stats} over the frames in which the stage ran."""
+    out = {s: stats([r.timings[s] for r in results if s in r.timings], percentiles, spread) for s in stages}
+    return {s: d for s, d in out.items() if d}
 
 
 def summarize(results: list[FrameResult], gt: PoseSet | None = None) -> dict:
