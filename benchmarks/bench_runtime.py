@@ -58,7 +58,8 @@ def main(argv=None):
                 "end_to_end_ms": {m: v["median"] for m, v in r["end_to_end"].items()},
                 "apr_alone_ms": r["apr_alone"]["median"], "decisions_agree": r["decisions_agree"],
                 "gemm_over_bf": r["matcher"]["gemm_over_bf"], "bf_ms": r["matcher"]["bf_ms"],
-                "gemm_ms": r["matcher"]["gemm_ms"], "counts_equal": r["matcher"]["counts_equal"],
+                "gemm_ms": r["matcher"]["gemm_ms"], "gemm_cold_over_bf": r["matcher"]["gemm_cold_over_bf"],
+                "counts_equal": r["matcher"]["counts_equal"],
                 "stages_fast": {k: v["median"] for k, v in r["stages"]["fast"].items()},
                 "stages_paper": {k: v["median"] for k, v in r["stages"]["paper"].items()},
             }
@@ -66,12 +67,13 @@ def main(argv=None):
         print(json.dumps(runs, indent=1))
         return 0
     print(f"{'fast split':<12}{'APR alone':>10}{'paper e2e':>11}{'fast e2e':>10}{'added paper':>13}{'added fast':>12}"
-          f"{'ratio':>7}{'GEMM/BF':>9}{'agree':>7}")
+          f"{'ratio':>7}{'GEMM/BF':>9}{'(cold)':>8}{'agree':>7}")
     for k, r in runs.items():
         print(f"{k:<12}{r['apr_alone_ms']:>10.1f}{r['end_to_end_ms']['paper']:>11.1f}{r['end_to_end_ms']['fast']:>10.1f}"
               f"{r['added_ms']['paper']:>13.1f}{r['added_ms']['fast']:>12.1f}{r['added_latency_ratio']:>7.3f}"
-              f"{r['gemm_over_bf']:>9.3f}{100 * r['decisions_agree']:>6.0f}%")
-    print("targets: added-latency ratio ≤ 0.35; GEMM ÷ BFMatcher ≤ 0.1 (each row is one interleaved run)")
+              f"{r['gemm_over_bf']:>9.3f}{r['gemm_cold_over_bf']:>8.3f}{100 * r['decisions_agree']:>6.0f}%")
+    print("targets: added-latency ratio ≤ 0.35; GEMM ÷ BFMatcher ≤ 0.1 (each row is one interleaved run; "
+          "GEMM with the database side prepared once per image, as the runtime runs it; (cold): prepared per call)")
     return 0
 
 

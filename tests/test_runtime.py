@@ -116,6 +116,29 @@ def test_gemm_equals_bf_on_random_and_real(scene):
             assert np.array_equal(m, g.mask(x, y, ratio)) and np.array_equal(m, gn.mask(x, y, ratio))
 
 
+def test_gemm_prepared_sides_and_sessions_stay_exact():
+    """Keyed train sets: prepared once, a packed-constant session from the second use, LRU eviction
+    of sessions and prepared sets, and a key reused for different contents rebuilds."""
+    rng = np.random.default_rng(3)
+    bf = BFMatcher()
+    a = rng.integers(0, 200, (300, 128)).astype(np.uint8)
+    trains = [rng.integers(0, 200, (n, 128)).astype(np.uint8) for n in (250, 180, 320)]
+    for t in trains:
+        t[:50] = np.clip(a[:50].astype(int) + rng.integers(-3, 4, (50, 128)), 0, 255)
+    for sessions, prepared in ((1, 3), (16, 2)):
+        g = GemmMatcher(2, sessions=sessions, prepared=prepared)
+        for rnd in range(3):
+            for k, t in enumerate(trains):
+                assert np.array_equal(g.mask(a, t, 0.8, key=k), bf.mask(a, t, 0.8)), (rnd, k)
+        live = sum(s.session is not None for s in g._prepared.values())
+        assert len(g._prepared) == prepared and live == (1 if prepared == 3 else 0)
+    g2 = GemmMatcher(1)
+    for _ in range(3):
+        g2.mask(a, trains[0], 0.8, key="x")
+    assert g2._prepared["x"].session is not None
+    assert np.array_equal(g2.mask(a, trains[1], 0.8, key="x"), bf.mask(a, trains[1], 0.8))  # other shape
+
+
 def test_ksapr_run_cli(scene, tmp_path, capsys):
     root, db, gt, pred, test = scene
     out, kept = tmp_path / "r.jsonl", tmp_path / "kept.txt"

@@ -167,26 +167,32 @@ def run_bench(o: BenchOptions) -> dict:
 
 
 def matcher_comparison(db, results, threads, pairs: int = 20, repeat: int = 5) -> dict:
-    """BFMatcher vs GEMM on real descriptor pairs (stored features of neighbouring database images),
-    timed interleaved; also checks that both count the same good matches."""
+    """BFMatcher vs GEMM on real descriptor pairs (stored features of random database image pairs),
+    timed interleaved; also checks that both count the same good matches.
+
+    ``gemm_ms`` is the GEMM matcher as the runtime uses it: the database image's side (transposed,
+    offset, squared norms) prepared once per image and reused, like the stored descriptors
+    themselves; ``gemm_cold_ms`` prepares it on every call."""
     if not db.has_features or db.n < 2:
         return {}
     cv2.setNumThreads(threads)
     rng = np.random.default_rng(0)
     bf, gm = BFMatcher(), GemmMatcher(threads)
     ratio = db.params.ratio
-    tb, tg, agree, sizes = [], [], 0, []
+    ts: dict = {"bf": [], "gemm": [], "gemm_cold": []}
+    agree, sizes = 0, []
     for _ in range(pairs):
         i, j = (int(v) for v in rng.choice(db.n, 2, replace=False))
         a, b = db.features(i)[1], db.features(j)[1]
         sizes.append((len(a), len(b)))
-        agree += bf.count(a, b, ratio) == gm.count(a, b, ratio)
-        for _ in range(repeat):
-            tb.append(_time(lambda: bf.count(a, b, ratio)))
-            tg.append(_time(lambda: gm.count(a, b, ratio)))
-    mb, mg = float(np.median(tb)) * 1e3, float(np.median(tg)) * 1e3
-    return {"bf_ms": mb, "gemm_ms": mg, "gemm_over_bf": mg / mb, "pairs": pairs, "counts_equal": agree / pairs,
-            "mean_keypoints": float(np.mean(sizes))}
+        agree += bf.count(a, b, ratio) == gm.count(a, b, ratio, key=j)
+        r = interleaved_ms({"bf": lambda: bf.count(a, b, ratio), "gemm": lambda: gm.count(a, b, ratio, key=j),
+                            "gemm_cold": lambda: gm.count(a, b, ratio)}, repeat)
+        for k, v in r.items():
+            ts[k].append(v)
+    mb, mg, mc = (float(np.median(ts[k])) for k in ("bf", "gemm", "gemm_cold"))
+    return {"bf_ms": mb, "gemm_ms": mg, "gemm_cold_ms": mc, "gemm_over_bf": mg / mb, "gemm_cold_over_bf": mc / mb,
+            "pairs": pairs, "counts_equal": agree / pairs, "mean_keypoints": float(np.mean(sizes)), "threads": threads}
 
 
 def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
@@ -262,7 +268,7 @@ def sweeps(db, threads: int) -> dict:
         a = rng.integers(0, 120, (k, 128)).astype(np.uint8)
         b = rng.integers(0, 120, (k, 128)).astype(np.uint8)
         t_bf = min(_time(lambda: bf.count(a, b, 0.7)) for _ in range(3))
-        t_g = min(_time(lambda: gm.count(a, b, 0.7)) for _ in range(3))
+        t_g = min(_time(lambda: gm.count(a, b, 0.7, key=("sweep", k))) for _ in range(3))  # side prepared
         out["matching"].append({"keypoints": k, "bf_ms": t_bf * 1e3, "gemm_ms": t_g * 1e3, "ratio": t_g / t_bf})
     src = cv2.cvtColor(db.image(0), cv2.COLOR_GRAY2BGR) if db.n else np.zeros((380, 380, 3), np.uint8)
     for s in (240, 320, 380, 480):

@@ -43,7 +43,8 @@ def summary_lines(r: dict) -> list[str]:
     mt = r.get("matcher")
     if mt:
         out.append(f"matcher on real descriptor pairs (~{mt['mean_keypoints']:.0f} keypoints): BFMatcher "
-                   f"{mt['bf_ms']:.2f} ms, GEMM {mt['gemm_ms']:.2f} ms → ratio {mt['gemm_over_bf']:.3f}; "
+                   f"{mt['bf_ms']:.2f} ms, GEMM {mt['gemm_ms']:.2f} ms → ratio {mt['gemm_over_bf']:.3f} (preparing "
+                   f"the database side on every call: {mt['gemm_cold_ms']:.2f} ms, {mt['gemm_cold_over_bf']:.3f}); "
                    f"same counts on {100 * mt['counts_equal']:.0f}% of pairs")
     if "apr_gflops" in r:
         m = r["model"]

@@ -7,8 +7,10 @@ Two matchers with identical results on SIFT's uint8-valued descriptors:
   two smallest per query row.  Descriptor values are integers 0–255 in 128 dimensions, so every
   product and partial sum is an integer below 2²⁴: the distances are exact and equal BFMatcher's
   bit for bit (the final sqrt is correctly rounded in float32 in both).  The default backend runs
-  the product as onnxruntime's integer GEMM (``MatMulInteger``, MLAS) followed by ``TopK`` in one
-  small graph; ``backend="numpy"`` uses a float32 BLAS product instead.
+  the product as one fused onnxruntime integer GEMM (``com.microsoft.MatMulIntegerToFloat``: MLAS
+  u8×s8 kernels, scale and bias applied per output tile) that yields ‖a‖² − d² directly; the two
+  smallest per row are then one ``argmax`` and one ``max`` pass in numpy.  ``backend="numpy"`` uses a
+  float32 BLAS product instead.
 
 The ratio test keeps query descriptor i when d₁ < ratio · d₂ (strict; d₁ ≤ d₂ its two nearest
 database distances, compared as BFMatcher's Python caller does: float32 distances promoted to
@@ -17,6 +19,7 @@ double); with fewer than two database descriptors nothing passes.
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 
 import cv2
 import numpy as np
@@ -57,68 +60,130 @@ class BFMatcher:
         return int(self.mask(query, train, ratio).sum())
 
 
-def _nearest_two_graph():
+def _score_graph(side: "_TrainSide | None" = None):
+    """score = 2·a·b − ‖b‖² = ‖a‖² − ‖a − b‖², one fused integer GEMM (MLAS u8×s8) with the scale
+    and bias applied per output tile.  B enters as int8 (b − 128) with zero point −128, so MLAS takes
+    its fast u8×s8 kernels; the accumulator is the exact integer a·b, and every value (|score| < 2²⁴)
+    is an exactly representable float32.  With ``side``, B and ‖b‖² are constants of the graph, so
+    onnxruntime packs B into MLAS's layout once, when the session is created."""
     from onnx import TensorProto as TP
-    from onnx import helper
+    from onnx import helper, numpy_helper
 
-    # B enters as int8 (b − 128) with zero point −128, so MLAS takes its fast u8×s8 kernels; the
-    # product is still the exact integer a·b.
-    nodes = [
-        helper.make_node("MatMulInteger", ["a", "bt", "", "bzp"], ["ab"]),  # int32, exact
-        helper.make_node("Add", ["ab", "ab"], ["ab2"]),
-        helper.make_node("Sub", ["ab2", "bb"], ["score"]),  # 2a·b − ‖b‖² = ‖a‖² − d²
-        helper.make_node("Constant", [], ["k"], value=helper.make_tensor("kv", TP.INT64, [1], [2])),
-        helper.make_node("TopK", ["score", "k"], ["top", "idx"], axis=1, largest=1, sorted=1),
-    ]
+    d, m = ("D", "M") if side is None else side.bt.shape
+    inputs = [helper.make_tensor_value_info("a", TP.UINT8, ["N", d])]
+    consts = [helper.make_tensor("two", TP.FLOAT, [], [2.0]), helper.make_tensor("one", TP.FLOAT, [], [1.0]),
+              helper.make_tensor("azp", TP.UINT8, [], [0]), helper.make_tensor("bzp", TP.INT8, [], [-128])]
+    if side is None:
+        inputs += [helper.make_tensor_value_info("bt", TP.INT8, [d, m]),
+                   helper.make_tensor_value_info("neg_bb", TP.FLOAT, [m])]
+    else:
+        consts += [numpy_helper.from_array(side.bt, "bt"), numpy_helper.from_array(side.neg_bb, "neg_bb")]
     g = helper.make_graph(
-        nodes, "ksapr_nearest_two",
-        [helper.make_tensor_value_info("a", TP.UINT8, ["N", "D"]),
-         helper.make_tensor_value_info("bt", TP.INT8, ["D", "M"]),
-         helper.make_tensor_value_info("bb", TP.INT32, [1, "M"])],
-        [helper.make_tensor_value_info("top", TP.INT32, ["N", 2]),
-         helper.make_tensor_value_info("idx", TP.INT64, ["N", 2])],
-        [helper.make_tensor("bzp", TP.INT8, [], [-128])],
-    )
-    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)]).SerializeToString()
+        [helper.make_node("MatMulIntegerToFloat", ["a", "bt", "two", "one", "azp", "bzp", "neg_bb"], ["score"],
+                          domain="com.microsoft")],
+        "ksapr_gemm_scores", inputs, [helper.make_tensor_value_info("score", TP.FLOAT, ["N", m])], consts)
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 13), helper.make_opsetid("com.microsoft", 1)])
+
+
+#: Size of one block of the score matrix (query rows × database descriptors, float32): small enough
+#: to stay in a core's L2 cache between the product and the two reductions over it.
+BLOCK_BYTES = 1 << 20
+
+
+class _TrainSide:
+    """A train set (database image) prepared for the GEMM: B as int8 b − 128, transposed
+    (v XOR 0x80 read as int8 is exactly v − 128), −‖b‖² as float32, and once it recurs, its own
+    session with B packed as a constant."""
+
+    __slots__ = ("bt", "neg_bb", "uses", "session")
+
+    def __init__(self, b: np.ndarray):
+        self.bt = np.ascontiguousarray((b ^ np.uint8(0x80)).view(np.int8).T)
+        self.neg_bb = -np.square(b, dtype=np.uint16).sum(axis=1, dtype=np.int64).astype(np.float32)
+        self.uses = 0
+        self.session = None
 
 
 class GemmMatcher:
-    """Nearest-two search by one matrix product (see module docstring)."""
+    """Nearest-two search by one matrix product (see module docstring).
+
+    ``threads``: onnxruntime intra-op threads for the product.  The match stage runs after the APR
+    and the query SIFT are done, so it may use the whole budget.
+
+    A train set passed with a ``key`` (the runtime passes the database index) is prepared once; from
+    its second use on it gets its own small session with B as a packed constant (about 30 % faster
+    per match; ~1 ms to build).  At most ``sessions`` such sessions are kept, least recently used
+    first out, and ``prepared`` prepared sets."""
 
     name = "gemm"
 
-    def __init__(self, threads: int | None = None, backend: str = "ort"):
+    def __init__(self, threads: int | None = None, backend: str = "ort", sessions: int = 16, prepared: int = 256):
         if backend not in ("ort", "numpy"):
             raise KsaprError(f"GEMM matcher backend must be 'ort' or 'numpy', got {backend!r}")
         self.backend = backend
-        self.threads = threads
+        self.threads = max(1, threads or 1)
+        self.max_sessions, self.max_prepared = sessions, prepared
         self._sess = None
         self._lock = threading.Lock()
-        self._prepared: dict = {}  # key → (bt, bb) of a train set seen before (e.g. a database image)
+        self._prepared: OrderedDict = OrderedDict()  # key → _TrainSide, least recently used first
+        self._live: OrderedDict = OrderedDict()  # keys whose _TrainSide holds a session
 
-    def _session(self):
+    def _new_session(self, side: _TrainSide | None = None):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = self.threads
+        so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        return ort.InferenceSession(_score_graph(side).SerializeToString(), so, providers=["CPUExecutionProvider"])
+
+    def _train_side(self, b: np.ndarray, key) -> _TrainSide:
+        if key is None:
+            return _TrainSide(b)
+        with self._lock:
+            side = self._prepared.get(key)
+            if side is None or side.bt.shape != (b.shape[1], b.shape[0]):  # a key names fixed contents
+                side = self._prepared[key] = _TrainSide(b)
+                if len(self._prepared) > self.max_prepared:
+                    old, _ = self._prepared.popitem(last=False)
+                    self._live.pop(old, None)
+            self._prepared.move_to_end(key)
+            side.uses += 1
+            if self.backend == "ort" and side.uses == 2 and self.max_sessions > 0:
+                side.session = self._new_session(side)
+                self._live[key] = None
+                if len(self._live) > self.max_sessions:
+                    old, _ = self._live.popitem(last=False)
+                    self._prepared[old].session = None
+            if key in self._live:
+                self._live.move_to_end(key)
+        return side
+
+    def _scores(self, a: np.ndarray, b: np.ndarray, side: _TrainSide) -> np.ndarray:
+        """‖a‖² − d² for every pair, float32 holding exact integers."""
+        if self.backend == "numpy":
+            s = np.float32(2.0) * (a.astype(np.float32) @ b.astype(np.float32).T)
+            s += side.neg_bb[None]
+            return s
+        sess = side.session
+        if sess is not None:
+            return sess.run(None, {"a": a})[0]
         if self._sess is None:
-            import onnxruntime as ort
+            with self._lock:
+                if self._sess is None:
+                    self._sess = self._new_session()
+        return self._sess.run(None, {"a": a, "bt": side.bt, "neg_bb": side.neg_bb})[0]
 
-            so = ort.SessionOptions()
-            so.intra_op_num_threads = self.threads or 0
-            so.inter_op_num_threads = 1
-            so.log_severity_level = 3
-            so.add_session_config_entry("session.intra_op.allow_spinning", "0")  # see ksapr.runtime.apr
-            self._sess = ort.InferenceSession(_nearest_two_graph(), so, providers=["CPUExecutionProvider"])
-        return self._sess
-
-    def _train_side(self, b: np.ndarray, key):
-        """(B as int8 b − 128, transposed; ‖b‖² as int32 [1, M]), cached by ``key`` when given."""
-        hit = self._prepared.get(key) if key is not None else None
-        if hit is None:
-            hit = (np.ascontiguousarray((b.T.astype(np.int16) - 128).astype(np.int8)),
-                   np.einsum("ij,ij->i", b.astype(np.int32), b.astype(np.int32))[None, :])
-            if key is not None:
-                if len(self._prepared) >= 256:
-                    self._prepared.clear()
-                self._prepared[key] = hit
-        return hit
+    def _block(self, a: np.ndarray, b: np.ndarray, side) -> tuple[np.ndarray, np.ndarray]:
+        s = self._scores(a, b, side)
+        rows = np.arange(len(s))
+        j = s.argmax(axis=1)
+        best = s[rows, j]
+        s[rows, j] = -np.inf  # one occurrence only: a tied second nearest stays
+        second = s[rows, s.argmax(axis=1)]  # a second argmax pass: faster than max() in numpy
+        af = a.astype(np.float32)
+        sq = np.einsum("ij,ij->i", af, af).astype(np.int64)  # exact: sums < 2²⁴
+        return sq - best.astype(np.int64), sq - second.astype(np.int64)
 
     def nearest_two_sq(self, query: np.ndarray, train: np.ndarray, key=None) -> tuple[np.ndarray, np.ndarray]:
         """Exact smallest and second-smallest squared L2 distances (int64) of each query row.
@@ -126,19 +191,12 @@ class GemmMatcher:
         ``key`` names a train set that recurs (a database image index): its prepared form is reused."""
         a = np.ascontiguousarray(query, dtype=np.uint8)
         b = np.ascontiguousarray(train, dtype=np.uint8)
-        aa = np.einsum("ij,ij->i", a.astype(np.int32), a.astype(np.int32)).astype(np.int64)
-        if self.backend == "ort":
-            with self._lock:
-                bt, bb = self._train_side(b, key)
-                top, _ = self._session().run(None, {"a": a, "bt": bt, "bb": bb})
-            return aa - top[:, 0], aa - top[:, 1]
-        bb = np.einsum("ij,ij->i", b.astype(np.int32), b.astype(np.int32))
-        d = (np.float32(-2.0) * (a.astype(np.float32) @ b.astype(np.float32).T)) + bb.astype(np.float32)[None]
-        j = np.argmin(d, axis=1)
-        rows = np.arange(len(a))
-        best = d[rows, j].copy()
-        d[rows, j] = np.inf
-        return aa + best.astype(np.int64), aa + d.min(axis=1).astype(np.int64)
+        side = self._train_side(b, key)
+        step = max(64, BLOCK_BYTES // (4 * len(b)))
+        if step >= len(a):
+            return self._block(a, b, side)
+        parts = [self._block(a[lo:lo + step], b, side) for lo in range(0, len(a), step)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     def mask(self, query: np.ndarray, train: np.ndarray, ratio: float, key=None) -> np.ndarray:
         if _empty(query, train):

@@ -120,7 +120,8 @@ class KeyframeSelector:
         else:
             self.apr = self.replay
         self.use_db_features = o.mode == "fast" and self.db.has_features
-        self.matcher = BFMatcher() if o.mode == "paper" else GemmMatcher(self.cv_threads)
+        # The match runs after the APR and the query SIFT are done: it may use the whole budget.
+        self.matcher = BFMatcher() if o.mode == "paper" else GemmMatcher(o.threads)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="ksapr-sift") if o.mode == "fast" else None
         self.matcher.count(np.zeros((2, 128), np.uint8), np.ones((2, 128), np.uint8), 0.7)  # warm-up
 
