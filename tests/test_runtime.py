@@ -12,7 +12,9 @@ from ksapr.posefile import PoseSet, read_poses, write_poses
 from ksapr.runtime.cli import run_main
 from ksapr.runtime.database import open_database
 from ksapr.runtime.features import FeatureExtractor
-from ksapr.runtime.matching import BFMatcher, GemmMatcher
+from ksapr.runtime.matching import BFMatcher, GemmMatcher, fused_kernel_status
+
+FUSED = fused_kernel_status() == "available"
 from ksapr.runtime.selector import KeyframeSelector, SelectorOptions, STAGES
 from ksapr.runtime.tracking import Tracker, bridge
 
@@ -101,7 +103,8 @@ def test_onnx_source_invalid_pose_and_conventions(scene, tmp_path):
 def test_gemm_equals_bf_on_random_and_real(scene):
     root, db, *_ = scene
     rng = np.random.default_rng(0)
-    bf, g, gn = BFMatcher(), GemmMatcher(2), GemmMatcher(2, "numpy")
+    bf = BFMatcher()
+    gemms = [GemmMatcher(2, b) for b in ("ort", "numpy")] + ([GemmMatcher(1, "fused")] if FUSED else [])
     a = rng.integers(0, 160, (700, 128)).astype(np.uint8)
     b = rng.integers(0, 160, (650, 128)).astype(np.uint8)
     b[:200] = np.clip(a[:200].astype(int) + rng.integers(-4, 5, (200, 128)), 0, 255)
@@ -113,7 +116,8 @@ def test_gemm_equals_bf_on_random_and_real(scene):
     for x, y in pairs:
         for ratio in (0.5, 0.7, 0.9):
             m = bf.mask(x, y, ratio)
-            assert np.array_equal(m, g.mask(x, y, ratio)) and np.array_equal(m, gn.mask(x, y, ratio))
+            for g in gemms:
+                assert np.array_equal(m, g.mask(x, y, ratio)), (g.backend, x.shape, y.shape, ratio)
 
 
 def test_gemm_prepared_sides_and_sessions_stay_exact():
@@ -126,17 +130,52 @@ def test_gemm_prepared_sides_and_sessions_stay_exact():
     for t in trains:
         t[:50] = np.clip(a[:50].astype(int) + rng.integers(-3, 4, (50, 128)), 0, 255)
     for sessions, prepared in ((1, 3), (16, 2)):
-        g = GemmMatcher(2, sessions=sessions, prepared=prepared)
+        g = GemmMatcher(2, "ort", sessions=sessions, prepared=prepared)
         for rnd in range(3):
             for k, t in enumerate(trains):
                 assert np.array_equal(g.mask(a, t, 0.8, key=k), bf.mask(a, t, 0.8)), (rnd, k)
         live = sum(s.session is not None for s in g._prepared.values())
         assert len(g._prepared) == prepared and live == (1 if prepared == 3 else 0)
-    g2 = GemmMatcher(1)
+    g2 = GemmMatcher(1, "ort")
     for _ in range(3):
         g2.mask(a, trains[0], 0.8, key="x")
     assert g2._prepared["x"].session is not None
     assert np.array_equal(g2.mask(a, trains[1], 0.8, key="x"), bf.mask(a, trains[1], 0.8))  # other shape
+
+
+@pytest.mark.skipif(not FUSED, reason=f"fused kernel: {fused_kernel_status()}")
+def test_fused_kernel_exact_on_edges():
+    """Sizes that are not multiples of the kernel's blocks, exact ties, the extreme values 0 and 255,
+    one or two database descriptors, keyed reuse: the fused kernel's distances equal brute force."""
+    rng = np.random.default_rng(5)
+    g = GemmMatcher(1, "fused")
+    cases = [(1, 2), (7, 31), (8, 32), (9, 33), (300, 65), (17, 500)]
+    for n, m in cases:
+        for lo, hi in ((0, 256), (250, 256), (0, 3)):
+            a = rng.integers(lo, hi, (n, 128)).astype(np.uint8)
+            b = rng.integers(lo, hi, (m, 128)).astype(np.uint8)
+            if m > 3:
+                b[1] = b[0]  # an exact tie: the second nearest equals the nearest
+            d = ((a[:, None, :].astype(np.int64) - b[None].astype(np.int64)) ** 2).sum(2)
+            d.sort(axis=1)
+            for key in (None, (n, m, lo, hi)):
+                b1, b2 = g.nearest_two_sq(a, b, key)
+                assert np.array_equal(b1, d[:, 0]) and np.array_equal(b2, d[:, 1]), (n, m, lo, hi, key)
+    with pytest.raises(KsaprError, match="backend"):
+        GemmMatcher(1, "blas")
+
+
+def test_gemm_falls_back_to_onnxruntime_without_the_kernel(monkeypatch):
+    import ksapr.runtime.matching as matching
+
+    monkeypatch.setattr(matching, "_nearest2", None)
+    assert "not built" in matching.fused_kernel_status()
+    g = GemmMatcher(1)
+    assert g.backend == "ort"
+    a = np.random.default_rng(0).integers(0, 255, (40, 128)).astype(np.uint8)
+    assert np.array_equal(g.mask(a, a[::-1], 0.8), BFMatcher().mask(a, a[::-1], 0.8))
+    with pytest.raises(KsaprError, match="not built"):
+        GemmMatcher(1, "fused")
 
 
 def test_ksapr_run_cli(scene, tmp_path, capsys):

@@ -22,7 +22,7 @@ from ksapr.errors import KsaprError
 from ksapr.runtime.apr import OnnxApr
 from ksapr.runtime.database import open_database
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions
-from ksapr.runtime.matching import BFMatcher, GemmMatcher
+from ksapr.runtime.matching import BFMatcher, GemmMatcher, fused_kernel_status
 from ksapr.runtime.retrieval import PoseRetriever
 from ksapr.runtime.selector import STAGES, KeyframeSelector, SelectorOptions
 from ksapr.runtime.summary import stats, timing_stats
@@ -151,7 +151,11 @@ def run_bench(o: BenchOptions) -> dict:
     if apr_alone:
         base = float(np.median(apr_alone))
         out["apr_alone"] = stats(apr_alone, (90, 99), spread=True)
-        out["added_latency"] = {m: out["end_to_end"][m]["median"] - base for m in results}
+        # Paired per frame: each frame ran APR alone, paper and fast back to back (rotating order), so
+        # the machine's slow and fast phases cancel in the differences.
+        out["added_latency"] = {
+            m: float(np.median([r.timings["total"] - t for r, t in zip(rs, apr_alone)]))
+            if len(rs) == len(apr_alone) else out["end_to_end"][m]["median"] - base for m, rs in results.items()}
         if {"paper", "fast"} <= set(results) and out["added_latency"]["paper"] > 0:
             out["added_latency_ratio"] = out["added_latency"]["fast"] / out["added_latency"]["paper"]
     out["matcher"] = matcher_comparison(db, results, o.threads)
@@ -192,7 +196,8 @@ def matcher_comparison(db, results, threads, pairs: int = 20, repeat: int = 5) -
             ts[k].append(v)
     mb, mg, mc = (float(np.median(ts[k])) for k in ("bf", "gemm", "gemm_cold"))
     return {"bf_ms": mb, "gemm_ms": mg, "gemm_cold_ms": mc, "gemm_over_bf": mg / mb, "gemm_cold_over_bf": mc / mb,
-            "pairs": pairs, "counts_equal": agree / pairs, "mean_keypoints": float(np.mean(sizes)), "threads": threads}
+            "pairs": pairs, "counts_equal": agree / pairs, "mean_keypoints": float(np.mean(sizes)), "threads": threads,
+            "gemm_backend": gm.backend}
 
 
 def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
@@ -244,7 +249,7 @@ def env_info(threads: int) -> dict:
 
     return {"ksapr": __version__, "onnxruntime": onnxruntime.__version__, "opencv": cv2.__version__,
             "numpy": np.__version__, "cpu": cpu_model(), "cores": os.cpu_count(), "threads": threads,
-            "python": platform.python_version()}
+            "python": platform.python_version(), "fused_kernel": fused_kernel_status()}
 
 
 def sweeps(db, threads: int) -> dict:

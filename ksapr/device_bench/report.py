@@ -43,7 +43,7 @@ def summary_lines(r: dict) -> list[str]:
     mt = r.get("matcher")
     if mt:
         out.append(f"matcher on real descriptor pairs (~{mt['mean_keypoints']:.0f} keypoints): BFMatcher "
-                   f"{mt['bf_ms']:.2f} ms, GEMM {mt['gemm_ms']:.2f} ms → ratio {mt['gemm_over_bf']:.3f} (preparing "
+                   f"{mt['bf_ms']:.2f} ms, GEMM [{mt.get('gemm_backend', '?')}] {mt['gemm_ms']:.2f} ms → ratio {mt['gemm_over_bf']:.3f} (preparing "
                    f"the database side on every call: {mt['gemm_cold_ms']:.2f} ms, {mt['gemm_cold_over_bf']:.3f}); "
                    f"same counts on {100 * mt['counts_equal']:.0f}% of pairs")
     if "apr_gflops" in r:
@@ -55,7 +55,8 @@ def summary_lines(r: dict) -> list[str]:
                       if m.get("torch_eager_ms") else "; torch not installed"))
     e = r["env"]
     out.append(f"env: {e['cpu']}, {e['cores']} cores, threads {e['threads']}, onnxruntime {e['onnxruntime']}, "
-               f"OpenCV {e['opencv']}, numpy {e['numpy']}, ksapr {e['ksapr']}")
+               f"OpenCV {e['opencv']}, numpy {e['numpy']}, ksapr {e['ksapr']}, fused matcher kernel: "
+               f"{e.get('fused_kernel', '?')}")
     return out
 
 

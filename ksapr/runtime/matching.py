@@ -3,14 +3,18 @@
 Two matchers with identical results on SIFT's uint8-valued descriptors:
 
 * :class:`BFMatcher` — OpenCV ``BFMatcher(NORM_L2).knnMatch(k=2)``, the paper's path;
-* :class:`GemmMatcher` — squared distances ‖a‖² + ‖b‖² − 2a·b from **one matrix product**, then the
+* :class:`GemmMatcher` — squared distances ‖a‖² + ‖b‖² − 2a·b from integer dot products, then the
   two smallest per query row.  Descriptor values are integers 0–255 in 128 dimensions, so every
-  product and partial sum is an integer below 2²⁴: the distances are exact and equal BFMatcher's
-  bit for bit (the final sqrt is correctly rounded in float32 in both).  The default backend runs
-  the product as one fused onnxruntime integer GEMM (``com.microsoft.MatMulIntegerToFloat``: MLAS
-  u8×s8 kernels, scale and bias applied per output tile) that yields ‖a‖² − d² directly; the two
-  smallest per row are then one ``argmax`` and one ``max`` pass in numpy.  ``backend="numpy"`` uses a
-  float32 BLAS product instead.
+  product and partial sum is an exact integer: the distances equal BFMatcher's bit for bit (the
+  final sqrt is correctly rounded in float32 in both).  Backends:
+
+  ``fused`` (default where the CPU has AVX-512 VNNI): a blocked integer GEMM micro-kernel
+  (``ksapr/runtime/_nearest2.c``) that keeps each row's two best scores in registers, so the N × M
+  score matrix is never written;
+  ``ort``: one onnxruntime integer GEMM (``com.microsoft.MatMulIntegerToFloat``, MLAS u8×s8 kernels)
+  yielding ‖a‖² − d² per pair, then two ``argmax`` passes in numpy over cache-sized row blocks;
+  ``numpy``: the same with a float32 BLAS product.  ``auto`` picks ``fused`` when it is built and the
+  CPU supports it, else ``ort``.
 
 The ratio test keeps query descriptor i when d₁ < ratio · d₂ (strict; d₁ ≤ d₂ its two nearest
 database distances, compared as BFMatcher's Python caller does: float32 distances promoted to
@@ -25,6 +29,22 @@ import cv2
 import numpy as np
 
 from ksapr.errors import KsaprError
+
+try:
+    from ksapr.runtime import _nearest2
+except ImportError:  # built without a C compiler: the onnxruntime backend stands in
+    _nearest2 = None
+
+BACKENDS = ("auto", "fused", "ort", "numpy")
+#: Row / descriptor granularity of the fused kernel (ROWS and 16 · VECS in _nearest2.c).
+_FUSED_ROWS, _FUSED_COLS = 8, 32
+
+
+def fused_kernel_status() -> str:
+    """'available', or why the fused kernel cannot run here."""
+    if _nearest2 is None:
+        return "not built (no C compiler at install time)"
+    return "available" if _nearest2.available() else "this CPU has no AVX-512 VNNI"
 
 
 def _empty(query, train) -> bool:
@@ -91,35 +111,53 @@ BLOCK_BYTES = 1 << 20
 
 
 class _TrainSide:
-    """A train set (database image) prepared for the GEMM: B as int8 b − 128, transposed
-    (v XOR 0x80 read as int8 is exactly v − 128), −‖b‖² as float32, and once it recurs, its own
-    session with B packed as a constant."""
+    """A train set (database image) prepared for the GEMM: B as int8 b − 128 (v XOR 0x80 read as
+    int8 is exactly v − 128) — for the fused kernel in its block layout with ‖b‖², otherwise
+    transposed with −‖b‖² as float32 and, once it recurs, its own session with B packed as a
+    constant."""
 
-    __slots__ = ("bt", "neg_bb", "uses", "session")
+    __slots__ = ("shape", "bt", "neg_bb", "uses", "session", "packed")
 
-    def __init__(self, b: np.ndarray):
-        self.bt = np.ascontiguousarray((b ^ np.uint8(0x80)).view(np.int8).T)
-        self.neg_bb = -np.square(b, dtype=np.uint16).sum(axis=1, dtype=np.int64).astype(np.float32)
-        self.uses = 0
-        self.session = None
+    def __init__(self, b: np.ndarray, fused: bool = False):
+        s8 = (b ^ np.uint8(0x80)).view(np.int8)
+        bb = np.square(b, dtype=np.uint16).sum(axis=1, dtype=np.int64)
+        self.shape, self.uses, self.session, self.packed = b.shape, 0, None, None
+        if fused:  # the kernel's layout (see _nearest2.c): 16-descriptor blocks, 4-byte groups
+            m, d = b.shape
+            m_pad = -(-m // _FUSED_COLS) * _FUSED_COLS
+            pad = np.zeros((m_pad, d), np.int8)
+            pad[:m] = s8
+            norms = np.full(m_pad, 1 << 30, np.int32)  # padding never ranks
+            norms[:m] = bb
+            blocks = np.ascontiguousarray(pad.reshape(m_pad // 16, 16, d // 4, 4).transpose(0, 2, 1, 3))
+            self.packed = (blocks, norms, m_pad // 16)
+            self.bt = self.neg_bb = None
+        else:
+            self.bt = np.ascontiguousarray(s8.T)
+            self.neg_bb = -bb.astype(np.float32)
 
 
 class GemmMatcher:
     """Nearest-two search by one matrix product (see module docstring).
 
-    ``threads``: onnxruntime intra-op threads for the product.  The match stage runs after the APR
-    and the query SIFT are done, so it may use the whole budget.
+    ``threads``: onnxruntime intra-op threads for the ``ort`` backend (the fused kernel runs on the
+    calling thread: on this 2-vCPU machine a second thread did not make it faster).
 
-    A train set passed with a ``key`` (the runtime passes the database index) is prepared once; from
-    its second use on it gets its own small session with B as a packed constant (about 30 % faster
-    per match; ~1 ms to build).  At most ``sessions`` such sessions are kept, least recently used
-    first out, and ``prepared`` prepared sets."""
+    A train set passed with a ``key`` (the runtime passes the database index; a key must always name
+    the same descriptors) is prepared once.  With ``ort``, from its second use on it also gets its own
+    small session with B as a packed constant (about 30 % faster per match; ~1 ms to build).  At most
+    ``sessions`` such sessions are kept, least recently used first out, and ``prepared`` prepared sets."""
 
     name = "gemm"
 
-    def __init__(self, threads: int | None = None, backend: str = "ort", sessions: int = 16, prepared: int = 256):
-        if backend not in ("ort", "numpy"):
-            raise KsaprError(f"GEMM matcher backend must be 'ort' or 'numpy', got {backend!r}")
+    def __init__(self, threads: int | None = None, backend: str = "auto", sessions: int = 16, prepared: int = 256):
+        if backend not in BACKENDS:
+            raise KsaprError(f"GEMM matcher backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        status = fused_kernel_status()
+        if backend == "fused" and status != "available":
+            raise KsaprError(f"the fused GEMM kernel cannot run: {status}; use backend='ort'")
+        if backend == "auto":
+            backend = "fused" if status == "available" else "ort"
         self.backend = backend
         self.threads = max(1, threads or 1)
         self.max_sessions, self.max_prepared = sessions, prepared
@@ -135,15 +173,19 @@ class GemmMatcher:
         so.intra_op_num_threads = self.threads
         so.inter_op_num_threads = 1
         so.log_severity_level = 3
+        # Workers spin only while a match runs: left spinning, they would hold a core for tens of
+        # ms after it, exactly when the next frame's APR and SIFT need both.
+        so.add_session_config_entry("session.force_spinning_stop", "1")
         return ort.InferenceSession(_score_graph(side).SerializeToString(), so, providers=["CPUExecutionProvider"])
 
     def _train_side(self, b: np.ndarray, key) -> _TrainSide:
+        fused = self.backend == "fused" and b.shape[1] == 128  # the kernel's width (SIFT)
         if key is None:
-            return _TrainSide(b)
+            return _TrainSide(b, fused)
         with self._lock:
             side = self._prepared.get(key)
-            if side is None or side.bt.shape != (b.shape[1], b.shape[0]):  # a key names fixed contents
-                side = self._prepared[key] = _TrainSide(b)
+            if side is None or side.shape != b.shape:  # a key must name fixed contents; cheap guard
+                side = self._prepared[key] = _TrainSide(b, fused)
                 if len(self._prepared) > self.max_prepared:
                     old, _ = self._prepared.popitem(last=False)
                     self._live.pop(old, None)
@@ -186,17 +228,26 @@ class GemmMatcher:
         return sq - best.astype(np.int64), sq - second.astype(np.int64)
 
     def nearest_two_sq(self, query: np.ndarray, train: np.ndarray, key=None) -> tuple[np.ndarray, np.ndarray]:
-        """Exact smallest and second-smallest squared L2 distances (int64) of each query row.
+        """Exact smallest and second-smallest squared L2 distances (integer arrays) of each query row.
 
         ``key`` names a train set that recurs (a database image index): its prepared form is reused."""
         a = np.ascontiguousarray(query, dtype=np.uint8)
         b = np.ascontiguousarray(train, dtype=np.uint8)
         side = self._train_side(b, key)
+        if side.packed is not None:
+            return self._fused(a, side)
         step = max(64, BLOCK_BYTES // (4 * len(b)))
         if step >= len(a):
             return self._block(a, b, side)
         parts = [self._block(a[lo:lo + step], b, side) for lo in range(0, len(a), step)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    @staticmethod
+    def _fused(a: np.ndarray, side: _TrainSide) -> tuple[np.ndarray, np.ndarray]:
+        blocks, norms, nblocks = side.packed
+        d1, d2 = np.empty(len(a), np.int32), np.empty(len(a), np.int32)
+        _nearest2.nearest2(a, blocks, norms, d1, d2, len(a), nblocks)
+        return d1, d2
 
     def mask(self, query: np.ndarray, train: np.ndarray, ratio: float, key=None) -> np.ndarray:
         if _empty(query, train):
@@ -220,8 +271,8 @@ _DEFAULT_GEMM = None
 
 
 def count_good_matches_gemm(query, train, ratio: float) -> int:
+    """Good matches with a process-wide GEMM matcher (γ calibration in the packer)."""
     global _DEFAULT_GEMM
     if _DEFAULT_GEMM is None:
         _DEFAULT_GEMM = GemmMatcher()
     return _DEFAULT_GEMM.count(query, train, ratio)
-
