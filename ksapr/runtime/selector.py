@@ -36,8 +36,8 @@ REASONS = ("keyframe", "no_candidate", "few_matches", "invalid_pose", "bad_image
 MODES = ("paper", "fast")
 
 #: (onnxruntime intra-op threads, OpenCV threads) for a budget of N threads, per mode.  Measured with
-#: benchmarks/bench_runtime.py --thread-sweep on 2 cores (see README): in ``fast`` the APR and the
-#: query SIFT overlap, so each gets its own share.
+#: benchmarks/bench_runtime.py, every split of 2 cores (see README): in ``fast`` the APR and the query
+#: SIFT overlap, so each gets its own share; two APR threads beside SIFT oversubscribe the cores.
 THREAD_SPLITS = {
     "paper": lambda n: (n, n),
     "fast": lambda n: (max(1, n - 1), 1) if n > 1 else (1, 1),
@@ -212,10 +212,10 @@ class KeyframeSelector:
             return FrameResult(name, False, "bad_image", error=f"expected a uint8 image, got {desc}")
         if pending is not None:
             fut, ftm = pending
-        elif self._pool is not None:
+        elif self._pool is not None and not isinstance(self.apr, PoseFileApr):
             ftm = {}  # filled by the SIFT thread
             fut = self._pool.submit(self._query_features, image, ftm)
-        else:
+        else:  # paper mode, or a pose file: the pose is there at once, no APR to overlap with
             fut = None
         out = np.asarray(self._predict(image, name, tm), dtype=np.float64).reshape(-1)
         if out.shape != (7,) or not np.all(np.isfinite(out)) or np.linalg.norm(out[3:]) < 1e-12:
