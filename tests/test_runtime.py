@@ -163,6 +163,10 @@ def test_fused_kernel_exact_on_edges():
                 assert np.array_equal(b1, d[:, 0]) and np.array_equal(b2, d[:, 1]), (n, m, lo, hi, key)
     with pytest.raises(KsaprError, match="backend"):
         GemmMatcher(1, "blas")
+    with pytest.raises(KsaprError, match="N×D and M×D"):
+        g.count(a[:, :64], b, 0.7)
+    w64 = rng.integers(0, 256, (40, 64)).astype(np.uint8)  # not SIFT's width: the onnxruntime path
+    assert np.array_equal(g.mask(w64, w64[::-1], 0.8, key="w64"), BFMatcher().mask(w64, w64[::-1], 0.8))
 
 
 def test_gemm_falls_back_to_onnxruntime_without_the_kernel(monkeypatch):

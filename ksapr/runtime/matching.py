@@ -36,8 +36,8 @@ except ImportError:  # built without a C compiler: the onnxruntime backend stand
     _nearest2 = None
 
 BACKENDS = ("auto", "fused", "ort", "numpy")
-#: Row / descriptor granularity of the fused kernel (ROWS and 16 · VECS in _nearest2.c).
-_FUSED_ROWS, _FUSED_COLS = 8, 32
+#: Database descriptors per step of the fused kernel (16 · VECS in _nearest2.c): the packing pads to it.
+_FUSED_COLS = 32
 
 
 def fused_kernel_status() -> str:
@@ -138,7 +138,7 @@ class _TrainSide:
 
 
 class GemmMatcher:
-    """Nearest-two search by one matrix product (see module docstring).
+    """Exact nearest-two search from integer dot products (see module docstring).
 
     ``threads``: onnxruntime intra-op threads for the ``ort`` backend (the fused kernel runs on the
     calling thread: on this 2-vCPU machine a second thread did not make it faster).
@@ -252,6 +252,8 @@ class GemmMatcher:
     def mask(self, query: np.ndarray, train: np.ndarray, ratio: float, key=None) -> np.ndarray:
         if _empty(query, train):
             return np.zeros(len(query), dtype=bool)
+        if np.ndim(query) != 2 or np.ndim(train) != 2 or np.shape(query)[1] != np.shape(train)[1]:
+            raise KsaprError(f"descriptor arrays must be N×D and M×D, got {np.shape(query)} and {np.shape(train)}")
         _check_uint8_range(query, train)
         b2, s2 = self.nearest_two_sq(query, train, key)
         return _ratio(b2, s2, ratio)
