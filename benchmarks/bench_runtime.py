@@ -1,6 +1,6 @@
 """Runtime targets in one run: added latency fast ÷ paper, GEMM ÷ BFMatcher, thread splits.
 
-    python benchmarks/bench_runtime.py [--frames 30] [--json]
+    python benchmarks/bench_runtime.py [--frames 60] [--json]
 
 Setup (as in the Runtime issue): the fox photos (../shared/data/fox) — database of the frames whose
 index is not a multiple of 5, queries = the others with their ground-truth poses (so retrieval and
@@ -28,7 +28,7 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     if not (SHARED / "fox").is_dir():
