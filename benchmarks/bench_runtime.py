@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -23,7 +24,7 @@ from ksapr.device_bench.bench import BenchOptions, run_bench
 from ksapr.export.dbpack import PackOptions, pack_dataset
 from ksapr.posefile import write_poses
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SHARED = Path(os.environ.get("KSAPR_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 
 
 def main(argv=None):
@@ -32,7 +33,7 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     if not (SHARED / "fox").is_dir():
-        print("needs ../shared/data/fox", file=sys.stderr)
+        print(f"needs the fox photos at {SHARED / 'fox'} (set KSAPR_SHARED_DATA or place ../shared/data)", file=sys.stderr)
         return 2
     from ksapr.export.onnx_export import ExportOptions, export_model
 

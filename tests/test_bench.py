@@ -50,3 +50,18 @@ def test_bench_db_images_as_queries_and_sweep(setup, capsys):
     out = capsys.readouterr().out
     assert "database poses" in out and "keypoints per image" in out and "SIFT ms" in out
     assert bench_main(["--db", str(d / "s.ksdb"), "--frames", "2"]) == 2
+
+
+@pytest.mark.shared
+def test_committed_runtime_benchmark_runs(shared_data, monkeypatch, capsys):
+    """benchmarks/bench_runtime.py end to end on 2 frames: every split reports finite ratios, the modes
+    agree, and the matchers count the same good matches (the timing targets are read off full runs)."""
+    import bench_runtime
+
+    monkeypatch.setattr(bench_runtime, "SHARED", shared_data)
+    assert bench_runtime.main(["--frames", "2", "--json"]) == 0
+    runs = json.loads(capsys.readouterr().out)
+    assert set(runs) == {"ort1_cv1", "ort1_cv2", "ort2_cv1", "ort2_cv2"}
+    for r in runs.values():
+        assert 0 < r["added_latency_ratio"] < 1 and 0 < r["gemm_over_bf"] < 1
+        assert r["decisions_agree"] == 1.0 and r["counts_equal"] == 1.0
