@@ -9,10 +9,10 @@
  * largest s per row: the N x M score matrix is never written to memory.  They become squared
  * distances d^2 = |a|^2 - 256 * sum(a) - s (exact integers; |d^2| < 2^23).
  *
- * Layout of the packed database side (built by matching._TrainSide): blocks of 16 descriptors
- * (a multiple of VECS blocks);
- * within a block, for each of the 32 groups of 4 dimensions, 16 descriptors x 4 bytes (one
- * 512-bit register).  Padding descriptors carry |b|^2 = 2^30 so they never rank.
+ * Layout of the packed database side (built by matching._TrainSide): blocks of 16 descriptors, a
+ * multiple of VECS blocks; within a block, for each of the 32 groups of 4 dimensions, 16
+ * descriptors x 4 bytes (one 512-bit register).  Padding descriptors carry |b|^2 = 2^30 so they
+ * never rank.
  *
  * Without AVX-512 VNNI (or on another architecture) available() is False and the matcher uses
  * onnxruntime instead.
@@ -26,8 +26,8 @@
 #define DIM 128
 #define GROUPS (DIM / 4)
 #define LANES 16
-#define ROWS 8 /* query rows per step: the caller pads n to a multiple */
-#define VECS 2 /* 16-descriptor blocks per step: the caller pads to a multiple */
+#define ROWS 8 /* query rows per step: nearest2() completes the last step with zero rows */
+#define VECS 2 /* 16-descriptor blocks per step: the packing pads to a multiple */
 #define CHUNK 16 /* 16-descriptor blocks per L1 tile (a multiple of VECS) */
 
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))

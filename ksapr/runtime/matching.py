@@ -9,7 +9,7 @@ Two matchers with identical results on SIFT's uint8-valued descriptors:
   final sqrt is correctly rounded in float32 in both).  Backends:
 
   ``fused`` (default where the CPU has AVX-512 VNNI): a blocked integer GEMM micro-kernel
-  (``ksapr/runtime/_nearest2.c``) that keeps each row's two best scores in registers, so the N × M
+  (``ksapr/runtime/_nearest2.c``) that keeps only each row's two best scores, so the N × M
   score matrix is never written;
   ``ort``: one onnxruntime integer GEMM (``com.microsoft.MatMulIntegerToFloat``, MLAS u8×s8 kernels)
   yielding ‖a‖² − d² per pair, then two ``argmax`` passes in numpy over cache-sized row blocks;
