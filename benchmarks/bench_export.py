@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from shared_data import SHARED
 
 from ksapr.export.models.recipe import recipe_state_dict
 from ksapr.export.onnx_export import ARCHS, ExportOptions, export_model, image_files
 from ksapr.pose import matrix_to_quat, rotation_error_deg
 from ksapr.runtime.apr import OnnxApr
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 FIXTURES = {"posenet-resnet34": ["posenet_resnet34"], "dfnet": ["dfnet"],
             "ms-transformer": ["ems_transposenet_7scenes", "ems_transposenet_cambridge"]}
 MEAN = np.array([0.485, 0.456, 0.406], np.float32).reshape(1, 3, 1, 1)

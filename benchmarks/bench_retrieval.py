@@ -16,11 +16,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from shared_data import SHARED
 
 from ksapr.posefile import read_poses
 from ksapr.runtime.retrieval import PoseRetriever, retrieve_literal
-
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def best_of(fn, repeat=5):

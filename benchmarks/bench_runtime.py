@@ -12,19 +12,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+from shared_data import SHARED
 
 from ksapr.datasets import load_dataset
 from ksapr.device_bench.bench import BenchOptions, run_bench
 from ksapr.export.dbpack import PackOptions, pack_dataset
 from ksapr.posefile import write_poses
-
-SHARED = Path(os.environ.get("KSAPR_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 
 
 def main(argv=None):

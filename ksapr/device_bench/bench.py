@@ -149,16 +149,14 @@ def run_bench(o: BenchOptions) -> dict:
         same = float(np.mean([x.keyframe == y.keyframe for x, y in zip(a, b)])) if a else None
     out["decisions_agree"] = same
     if apr_alone:
-        base = float(np.median(apr_alone))
         out["apr_alone"] = stats(apr_alone, (90, 99), spread=True)
-        # Paired per frame: each frame ran APR alone, paper and fast back to back (rotating order), so
-        # the machine's slow and fast phases cancel in the differences.
-        out["added_latency"] = {
-            m: float(np.median([r.timings["total"] - t for r, t in zip(rs, apr_alone)]))
-            if len(rs) == len(apr_alone) else out["end_to_end"][m]["median"] - base for m, rs in results.items()}
+        # Paired per frame (every mode and APR alone ran on every measured frame, back to back in
+        # rotating order), so the machine's slow and fast phases cancel in the differences.
+        out["added_latency"] = {m: float(np.median([r.timings["total"] - t for r, t in zip(rs, apr_alone, strict=True)]))
+                                for m, rs in results.items()}
         if {"paper", "fast"} <= set(results) and out["added_latency"]["paper"] > 0:
             out["added_latency_ratio"] = out["added_latency"]["fast"] / out["added_latency"]["paper"]
-    out["matcher"] = matcher_comparison(db, results, o.threads)
+    out["matcher"] = matcher_comparison(db, o.threads)
     if o.model:
         out.update(model_section(o.model, o.threads, float(np.median(apr_alone)) if apr_alone else None))
     out["env"] = env_info(o.threads)
@@ -170,7 +168,7 @@ def run_bench(o: BenchOptions) -> dict:
     return out
 
 
-def matcher_comparison(db, results, threads, pairs: int = 20, repeat: int = 5) -> dict:
+def matcher_comparison(db, threads, pairs: int = 20, repeat: int = 5) -> dict:
     """BFMatcher vs GEMM on real descriptor pairs (stored features of random database image pairs),
     timed interleaved; also checks that both count the same good matches.
 
