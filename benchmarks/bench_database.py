@@ -6,6 +6,7 @@ Databases are written with synthetic blobs of realistic size (25 KB per image, 1
 features per image); what is timed is :func:`open_database` (map + root/header checks), then first
 access to the poses (CRC32 of the pose arrays) and to one image (blob-index check + CRC + decode).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,10 +28,19 @@ def make(path: Path, n: int, rng) -> None:
     q = rng.normal(size=(n, 4))
     kp = rng.random((100, 2)).astype(np.float32) * 380
     de = rng.integers(0, 256, (100, 128), dtype=np.uint8)
-    write_database(path, DatabaseContent(
-        [f"seq-{i // 1000:02d}/frame-{i % 1000:06d}.color.png" for i in range(n)], rng.normal(size=(n, 3)),
-        q / np.linalg.norm(q, axis=1, keepdims=True), [jpeg] * n, (380, 380), features=[(kp, de)] * n,
-        feature_detector="sift", feature_params_json="{}"))
+    write_database(
+        path,
+        DatabaseContent(
+            [f"seq-{i // 1000:02d}/frame-{i % 1000:06d}.color.png" for i in range(n)],
+            rng.normal(size=(n, 3)),
+            q / np.linalg.norm(q, axis=1, keepdims=True),
+            [jpeg] * n,
+            (380, 380),
+            features=[(kp, de)] * n,
+            feature_detector="sift",
+            feature_params_json="{}",
+        ),
+    )
 
 
 def median_ms(fn, repeat=30):
@@ -59,7 +69,7 @@ def main(argv=None):
 
             def open_poses():
                 db = open_database(p)
-                db.positions, db.rotations
+                _ = db.positions, db.rotations
                 db.close()
 
             def open_first_image():
@@ -67,18 +77,28 @@ def main(argv=None):
                 db.image(n // 2), db.features(n // 2)
                 db.close()
 
-            rows.append({"n_images": n, "file_mb": p.stat().st_size / 1e6, "open_ms": median_ms(open_close),
-                         "open_plus_poses_ms": median_ms(open_poses),
-                         "open_plus_one_image_ms": median_ms(open_first_image)})
+            rows.append(
+                {
+                    "n_images": n,
+                    "file_mb": p.stat().st_size / 1e6,
+                    "open_ms": median_ms(open_close),
+                    "open_plus_poses_ms": median_ms(open_poses),
+                    "open_plus_one_image_ms": median_ms(open_first_image),
+                }
+            )
     if a.json:
         print(json.dumps(rows, indent=1))
         return
     print(f"{'images':>8}{'file MB':>10}{'open ms':>10}{'+poses ms':>11}{'+1 image ms':>13}")
     for r in rows:
-        print(f"{r['n_images']:>8}{r['file_mb']:>10.1f}{r['open_ms']:>10.3f}{r['open_plus_poses_ms']:>11.3f}"
-              f"{r['open_plus_one_image_ms']:>13.3f}")
-    print(f"open time ratio {rows[-1]['n_images']}/{rows[0]['n_images']} images: "
-          f"{rows[-1]['open_ms'] / rows[0]['open_ms']:.2f} (target ≤ 5 ms and ~1)")
+        print(
+            f"{r['n_images']:>8}{r['file_mb']:>10.1f}{r['open_ms']:>10.3f}{r['open_plus_poses_ms']:>11.3f}"
+            f"{r['open_plus_one_image_ms']:>13.3f}"
+        )
+    print(
+        f"open time ratio {rows[-1]['n_images']}/{rows[0]['n_images']} images: "
+        f"{rows[-1]['open_ms'] / rows[0]['open_ms']:.2f} (target ≤ 5 ms and ~1)"
+    )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ real test predictions, tiled) when ../shared/data is present, and 1 000 000 synt
 Reports µs/query for the batched and the single-query API and the speed-up over the literal loop
 (timed on a subset of the same queries; the results are checked equal on that subset).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -72,8 +73,17 @@ def main(argv=None):
         train = read_poses(f"{kings}_train_gt.txt")
         pred = read_poses(f"{kings}_predict.txt")
         reps = 30
-        results.append(run_case("KingsCollege (real, 1 220 poses)", train.t, train.q,
-                                np.tile(pred.t, (reps, 1)), np.tile(pred.q, (reps, 1)), 1.5, len(pred)))
+        results.append(
+            run_case(
+                "KingsCollege (real, 1 220 poses)",
+                train.t,
+                train.q,
+                np.tile(pred.t, (reps, 1)),
+                np.tile(pred.q, (reps, 1)),
+                1.5,
+                len(pred),
+            )
+        )
     else:
         print("note: ../shared/data absent; KingsCollege case skipped", file=sys.stderr)
     n = 1_000_000
@@ -87,12 +97,16 @@ def main(argv=None):
     if args.json:
         print(json.dumps(results, indent=1))
         return
-    print(f"{'case':<34}{'build ms':>9}{'batch µs/q':>12}{'single µs/q':>12}{'literal µs/q':>14}"
-          f"{'speed-up (batch)':>18}{'found':>7}")
+    print(
+        f"{'case':<34}{'build ms':>9}{'batch µs/q':>12}{'single µs/q':>12}{'literal µs/q':>14}"
+        f"{'speed-up (batch)':>18}{'found':>7}"
+    )
     for r in results:
-        print(f"{r['case']:<34}{r['build_ms']:>9.1f}{r['batch_us_per_query']:>12.2f}"
-              f"{r['single_us_per_query']:>12.1f}{r['literal_us_per_query']:>14.0f}"
-              f"{r['speedup_batch_vs_literal']:>17.0f}x{r['found_ratio']:>7.2f}")
+        print(
+            f"{r['case']:<34}{r['build_ms']:>9.1f}{r['batch_us_per_query']:>12.2f}"
+            f"{r['single_us_per_query']:>12.1f}{r['literal_us_per_query']:>14.0f}"
+            f"{r['speedup_batch_vs_literal']:>17.0f}x{r['found_ratio']:>7.2f}"
+        )
     print("targets: ≤ 10 µs/query on KingsCollege, ≤ 50 µs/query on 1e6 poses (batched API); paper: 1–2 ms")
 
 

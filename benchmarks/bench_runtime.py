@@ -8,6 +8,7 @@ matching run on every frame); APR = PoseNet-ResNet34 exported with random weight
 frame; the pose file drives retrieval).  For ``fast`` every (onnxruntime, OpenCV) thread split of a
 2-thread budget is measured; ``paper`` uses 2 / 2.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,7 +32,9 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     if not (SHARED / "fox").is_dir():
-        print(f"needs the fox photos at {SHARED / 'fox'} (set KSAPR_SHARED_DATA or place ../shared/data)", file=sys.stderr)
+        print(
+            f"needs the fox photos at {SHARED / 'fox'} (set KSAPR_SHARED_DATA or place ../shared/data)", file=sys.stderr
+        )
         return 2
     from ksapr.export.onnx_export import ExportOptions, export_model
 
@@ -45,19 +48,35 @@ def main(argv=None):
         write_poses(tmp / "query.txt", ds.poses.subset(idx[q]))
         dtr = load_dataset(SHARED / "fox", layout="posefile", poses=str(tmp / "train.txt"))
         pack_dataset(dtr, tmp / "fox.ksdb", PackOptions(d_th=1.0, gamma=30, progress=False))
-        export_model(ExportOptions("posenet-resnet34", "random", str(tmp / "posenet.onnx"), latency_runs=2),
-                     progress=lambda s: None)
+        export_model(
+            ExportOptions("posenet-resnet34", "random", str(tmp / "posenet.onnx"), latency_runs=2),
+            progress=lambda s: None,
+        )
         runs = {}
         for split in ((1, 1), (1, 2), (2, 1), (2, 2)):
-            r = run_bench(BenchOptions(str(tmp / "fox.ksdb"), str(tmp / "posenet.onnx"), str(tmp / "query.txt"),
-                                       str(SHARED / "fox"), frames=a.frames, warmup=3, threads=2,
-                                       thread_splits={"fast": split}, progress=False))
+            r = run_bench(
+                BenchOptions(
+                    str(tmp / "fox.ksdb"),
+                    str(tmp / "posenet.onnx"),
+                    str(tmp / "query.txt"),
+                    str(SHARED / "fox"),
+                    frames=a.frames,
+                    warmup=3,
+                    threads=2,
+                    thread_splits={"fast": split},
+                    progress=False,
+                )
+            )
             runs[f"ort{split[0]}_cv{split[1]}"] = {
-                "added_latency_ratio": r["added_latency_ratio"], "added_ms": r["added_latency"],
+                "added_latency_ratio": r["added_latency_ratio"],
+                "added_ms": r["added_latency"],
                 "end_to_end_ms": {m: v["median"] for m, v in r["end_to_end"].items()},
-                "apr_alone_ms": r["apr_alone"]["median"], "decisions_agree": r["decisions_agree"],
-                "gemm_over_bf": r["matcher"]["gemm_over_bf"], "bf_ms": r["matcher"]["bf_ms"],
-                "gemm_ms": r["matcher"]["gemm_ms"], "gemm_cold_over_bf": r["matcher"]["gemm_cold_over_bf"],
+                "apr_alone_ms": r["apr_alone"]["median"],
+                "decisions_agree": r["decisions_agree"],
+                "gemm_over_bf": r["matcher"]["gemm_over_bf"],
+                "bf_ms": r["matcher"]["bf_ms"],
+                "gemm_ms": r["matcher"]["gemm_ms"],
+                "gemm_cold_over_bf": r["matcher"]["gemm_cold_over_bf"],
                 "counts_equal": r["matcher"]["counts_equal"],
                 "stages_fast": {k: v["median"] for k, v in r["stages"]["fast"].items()},
                 "stages_paper": {k: v["median"] for k, v in r["stages"]["paper"].items()},
@@ -65,14 +84,20 @@ def main(argv=None):
     if a.json:
         print(json.dumps(runs, indent=1))
         return 0
-    print(f"{'fast split':<12}{'APR alone':>10}{'paper e2e':>11}{'fast e2e':>10}{'added paper':>13}{'added fast':>12}"
-          f"{'ratio':>7}{'GEMM/BF':>9}{'(cold)':>8}{'agree':>7}")
+    print(
+        f"{'fast split':<12}{'APR alone':>10}{'paper e2e':>11}{'fast e2e':>10}{'added paper':>13}{'added fast':>12}"
+        f"{'ratio':>7}{'GEMM/BF':>9}{'(cold)':>8}{'agree':>7}"
+    )
     for k, r in runs.items():
-        print(f"{k:<12}{r['apr_alone_ms']:>10.1f}{r['end_to_end_ms']['paper']:>11.1f}{r['end_to_end_ms']['fast']:>10.1f}"
-              f"{r['added_ms']['paper']:>13.1f}{r['added_ms']['fast']:>12.1f}{r['added_latency_ratio']:>7.3f}"
-              f"{r['gemm_over_bf']:>9.3f}{r['gemm_cold_over_bf']:>8.3f}{100 * r['decisions_agree']:>6.0f}%")
-    print("targets: added-latency ratio ≤ 0.35; GEMM ÷ BFMatcher ≤ 0.1 (each row is one interleaved run; "
-          "GEMM with the database side prepared once per image, as the runtime runs it; (cold): prepared per call)")
+        print(
+            f"{k:<12}{r['apr_alone_ms']:>10.1f}{r['end_to_end_ms']['paper']:>11.1f}{r['end_to_end_ms']['fast']:>10.1f}"
+            f"{r['added_ms']['paper']:>13.1f}{r['added_ms']['fast']:>12.1f}{r['added_latency_ratio']:>7.3f}"
+            f"{r['gemm_over_bf']:>9.3f}{r['gemm_cold_over_bf']:>8.3f}{100 * r['decisions_agree']:>6.0f}%"
+        )
+    print(
+        "targets: added-latency ratio ≤ 0.35; GEMM ÷ BFMatcher ≤ 0.1 (each row is one interleaved run; "
+        "GEMM with the database side prepared once per image, as the runtime runs it; (cold): prepared per call)"
+    )
     return 0
 
 

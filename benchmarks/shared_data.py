@@ -1,5 +1,6 @@
 """Where the benchmarks find the real data: ``$KSAPR_SHARED_DATA``, else ``../shared/data`` beside the
 checkout (the same rule as the tests' ``shared_data`` fixture)."""
+
 import os
 from pathlib import Path
 

@@ -4,6 +4,7 @@ Subpackages: :mod:`ksapr.export` (models → ONNX, datasets → ``.ksdb``), :mod
 (the on-device reference pipeline, no torch), :mod:`ksapr.device_bench` (``ksapr-bench``) and
 :mod:`ksapr.unity_bridge` (Unity bundle).
 """
+
 from ksapr.errors import (
     BundleError,
     ConventionMismatchError,
@@ -19,7 +20,6 @@ from ksapr.errors import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "__version__",
     "BundleError",
     "ConventionMismatchError",
     "DatabaseFormatError",
@@ -29,4 +29,5 @@ __all__ = [
     "ModelExportError",
     "PoseError",
     "PoseFileError",
+    "__version__",
 ]

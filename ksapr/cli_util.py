@@ -1,4 +1,5 @@
 """Shared CLI plumbing: one-line errors with exit code 2, JSON output, tables."""
+
 from __future__ import annotations
 
 import functools

@@ -17,6 +17,7 @@ Readers keep the dataset's native frame and axes and say so in :class:`Dataset` 
 ``camera_axes``, ``pose_note``); nothing is converted silently.  ``poses=`` replaces the reader's
 poses by image name — build the database in the frame your APR predicts in.
 """
+
 from __future__ import annotations
 
 import json
@@ -139,8 +140,15 @@ def _read_7scenes(root: Path, split: str, strict: bool):
             paths.append(img)
             mats.append(m)
     t, q = matrix_to_pose(np.array(mats).reshape(-1, 4, 4)) if mats else (np.zeros((0, 3)), np.zeros((0, 4)))
-    return names, paths, PoseSet(names, t, q, str(root)), NATIVE_FRAMES["7scenes"], "opencv", \
-        "from frame-*.pose.txt (4x4 camera-to-world)", missing
+    return (
+        names,
+        paths,
+        PoseSet(names, t, q, str(root)),
+        NATIVE_FRAMES["7scenes"],
+        "opencv",
+        "from frame-*.pose.txt (4x4 camera-to-world)",
+        missing,
+    )
 
 
 def _read_cambridge(root: Path, split: str, strict: bool):
@@ -150,7 +158,7 @@ def _read_cambridge(root: Path, split: str, strict: bool):
         if not p.is_file():
             raise DatasetError(f"{p}: split file missing (Cambridge layout)")
         lines = p.read_text().splitlines()
-        body = parse_pose_lines(["" if i < 3 else l for i, l in enumerate(lines)], str(p))
+        body = parse_pose_lines(["" if i < 3 else ln for i, ln in enumerate(lines)], str(p))
         names += body.names
         vals.append((body.t, body.q))
     t = np.concatenate([v[0] for v in vals]) if vals else np.zeros((0, 3))
@@ -158,10 +166,15 @@ def _read_cambridge(root: Path, split: str, strict: bool):
     q = quat_conjugate(q)  # world-to-camera → camera-to-world
     paths = [root / n for n in names]
     keep, missing = _existing(names, paths, strict, root)
-    return ([names[i] for i in keep], [paths[i] for i in keep], PoseSet([names[i] for i in keep], t[keep], q[keep], str(root)),
-            NATIVE_FRAMES["cambridge"], "opencv",
-            "dataset_*.txt stores camera centre + world-to-camera quaternion; stored conjugated (camera-to-world)",
-            missing)
+    return (
+        [names[i] for i in keep],
+        [paths[i] for i in keep],
+        PoseSet([names[i] for i in keep], t[keep], q[keep], str(root)),
+        NATIVE_FRAMES["cambridge"],
+        "opencv",
+        "dataset_*.txt stores camera centre + world-to-camera quaternion; stored conjugated (camera-to-world)",
+        missing,
+    )
 
 
 def _existing(names, paths, strict, root):
@@ -214,8 +227,15 @@ def _read_nerf(root: Path, split: str, strict: bool):
     t, q = matrix_to_pose(np.array(mats).reshape(-1, 4, 4)) if mats else (np.zeros((0, 3)), np.zeros((0, 4)))
     keep, missing = _existing(names, paths, strict, root)
     kn = [names[i] for i in keep]
-    return kn, [paths[i] for i in keep], PoseSet(kn, t[keep], q[keep], str(root)), \
-        "nerf transforms.json world", "opengl", "from transform_matrix (4x4 camera-to-world)", missing
+    return (
+        kn,
+        [paths[i] for i in keep],
+        PoseSet(kn, t[keep], q[keep], str(root)),
+        "nerf transforms.json world",
+        "opengl",
+        "from transform_matrix (4x4 camera-to-world)",
+        missing,
+    )
 
 
 def _read_posefile(root: Path, split: str, strict: bool, poses: str | None):
@@ -225,8 +245,15 @@ def _read_posefile(root: Path, split: str, strict: bool, poses: str | None):
     paths = [root / n for n in ps.names]
     keep, missing = _existing(ps.names, paths, strict, root)
     sub = ps.subset(keep)
-    return sub.names, [paths[i] for i in keep], sub, f"as in {Path(poses).name}", "opengl", \
-        f"poses from {Path(poses).name}", missing
+    return (
+        sub.names,
+        [paths[i] for i in keep],
+        sub,
+        f"as in {Path(poses).name}",
+        "opengl",
+        f"poses from {Path(poses).name}",
+        missing,
+    )
 
 
 def load_dataset(
@@ -250,7 +277,9 @@ def load_dataset(
         if layout == "posefile":
             out = _read_posefile(root, split, strict, poses)
         else:
-            out = {"7scenes": _read_7scenes, "cambridge": _read_cambridge, "nerf": _read_nerf}[layout](root, split, strict)
+            out = {"7scenes": _read_7scenes, "cambridge": _read_cambridge, "nerf": _read_nerf}[layout](
+                root, split, strict
+            )
     except PoseError as e:
         raise DatasetError(f"{root}: bad pose in dataset ({e})") from None
     names, paths, ps, frame, axes, note, missing = out
@@ -275,6 +304,16 @@ def replace_poses(ds: Dataset, poses: PoseSet, allow_missing: bool) -> Dataset:
     keep = [i for i, n in enumerate(ds.names) if n in idx]
     names = [ds.names[i] for i in keep]
     sub = poses.subset([idx[n] for n in names])
-    return Dataset(ds.layout, ds.root, ds.scene, ds.split, names, [ds.paths[i] for i in keep], sub,
-                   f"as in {Path(poses.source).name}", ds.camera_axes,
-                   f"poses replaced from {Path(poses.source).name}", ds.missing + absent)
+    return Dataset(
+        ds.layout,
+        ds.root,
+        ds.scene,
+        ds.split,
+        names,
+        [ds.paths[i] for i in keep],
+        sub,
+        f"as in {Path(poses.source).name}",
+        ds.camera_axes,
+        f"poses replaced from {Path(poses.source).name}",
+        ds.missing + absent,
+    )

@@ -3,6 +3,7 @@
 CLIs catch ``KsaprError`` and print ``error: <message>`` on one line with exit code 2; any other
 exception is an internal bug (exit 1).
 """
+
 from __future__ import annotations
 
 

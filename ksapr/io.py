@@ -1,4 +1,5 @@
 """Small I/O helpers shared by every writer: atomic files and directories."""
+
 from __future__ import annotations
 
 import contextlib
@@ -30,11 +31,10 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

@@ -1,4 +1,5 @@
 """The KS-APR paper's accuracy metrics for a set of frames."""
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -33,10 +34,7 @@ def accuracy_from_errors(t_err, r_err) -> Accuracy:
     n = int(t_err.size)
     if n == 0:
         return Accuracy(0, float("nan"), float("nan"), float("nan"), float("nan"), float("nan"))
-    share = {
-        k: float(100.0 * np.mean((t_err <= tt) & (r_err <= rr)))
-        for k, (tt, rr) in PAPER_THRESHOLDS.items()
-    }
+    share = {k: float(100.0 * np.mean((t_err <= tt) & (r_err <= rr))) for k, (tt, rr) in PAPER_THRESHOLDS.items()}
     return Accuracy(n, float(np.median(t_err)), float(np.median(r_err)), **share)
 
 

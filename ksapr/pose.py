@@ -8,6 +8,7 @@ and recorded in metadata, never inside the pipeline.
 
 All functions are vectorised over leading axes and work in float64.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -68,9 +69,15 @@ def quat_to_matrix(q) -> np.ndarray:
     w, x, y, z = np.moveaxis(normalize_quat(q), -1, 0)
     r = np.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         axis=-1,
     )
@@ -167,19 +174,19 @@ class Pose:
     q: np.ndarray  # (4,) unit, wxyz
 
     @classmethod
-    def from_matrix(cls, m) -> "Pose":
+    def from_matrix(cls, m) -> Pose:
         t, q = matrix_to_pose(m)
         return cls(t, q)
 
     @classmethod
-    def identity(cls) -> "Pose":
+    def identity(cls) -> Pose:
         return cls(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
 
     def matrix(self) -> np.ndarray:
         return pose_to_matrix(self.t, self.q)
 
-    def inverse(self) -> "Pose":
+    def inverse(self) -> Pose:
         return Pose.from_matrix(np.linalg.inv(self.matrix()))
 
-    def __matmul__(self, other: "Pose") -> "Pose":
+    def __matmul__(self, other: Pose) -> Pose:
         return Pose.from_matrix(self.matrix() @ other.matrix())

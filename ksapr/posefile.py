@@ -3,6 +3,7 @@
 Blank lines and ``#`` comments are allowed.  Positions and quaternions are camera-to-world (see
 :mod:`ksapr.pose`).  Every error names the file and the line number.
 """
+
 from __future__ import annotations
 
 import math
@@ -38,7 +39,7 @@ class PoseSet:
     def index(self) -> dict[str, int]:
         return {n: i for i, n in enumerate(self.names)}
 
-    def subset(self, idx) -> "PoseSet":
+    def subset(self, idx) -> PoseSet:
         idx = np.asarray(idx, dtype=np.int64)
         return PoseSet([self.names[i] for i in idx], self.t[idx], self.q[idx], self.source)
 

@@ -1,4 +1,5 @@
 """Timing that survives a noisy machine: interleave what is compared, quote medians."""
+
 from __future__ import annotations
 
 import time

@@ -7,6 +7,7 @@ iteration applies one seeded mutation (bit flips, byte overwrite, truncation, in
 zeroed range, extension) and then reads everything: open, poses, names, params, metadata, every
 image and feature block.  A crash would end the process (non-zero exit).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,7 +27,7 @@ from ksapr.runtime.database import open_database
 
 def read_all(path: str) -> None:
     with open_database(path) as db:
-        db.positions, db.rotations, db.names, db.params, db.metadata, db.image_size
+        _ = db.positions, db.rotations, db.names, db.params, db.metadata, db.image_size
         for i in range(db.n):
             db.image(i)
             if db.has_features:
@@ -51,20 +52,20 @@ def mutate(data: bytes, rng: np.random.Generator) -> bytes:
     elif kind == 3:  # overwrite a range with random bytes
         i = int(rng.integers(0, n))
         k = int(rng.integers(1, 64))
-        d[i:i + k] = rng.integers(0, 256, len(d[i:i + k]), dtype=np.uint8).tobytes()
+        d[i : i + k] = rng.integers(0, 256, len(d[i : i + k]), dtype=np.uint8).tobytes()
     elif kind == 4:  # insert bytes
         i = int(rng.integers(0, n))
         d[i:i] = rng.integers(0, 256, int(rng.integers(1, 16)), dtype=np.uint8).tobytes()
     elif kind == 5:  # delete bytes
         i = int(rng.integers(0, n))
-        del d[i:i + int(rng.integers(1, 16))]
+        del d[i : i + int(rng.integers(1, 16))]
     else:  # zero a range, or set a 32-bit word to an extreme value
         i = int(rng.integers(0, max(1, n - 4)))
         if rng.random() < 0.5:
-            k = len(d[i:i + int(rng.integers(1, 32))])
-            d[i:i + k] = bytes(k)
+            k = len(d[i : i + int(rng.integers(1, 32))])
+            d[i : i + k] = bytes(k)
         else:
-            d[i:i + 4] = int(rng.choice([0xFFFFFFFF, 0x7FFFFFFF, 0x80000000, 0])).to_bytes(4, "little")
+            d[i : i + 4] = int(rng.choice([0xFFFFFFFF, 0x7FFFFFFF, 0x80000000, 0])).to_bytes(4, "little")
     return bytes(d)
 
 
@@ -84,13 +85,18 @@ def fuzz(path: str | os.PathLike, iterations: int = 10000, seed: int = 0) -> dic
                 outcomes["valid"] += 1
             except DatabaseFormatError:
                 outcomes["format_error"] += 1
-            except Exception as e:  # noqa: BLE001 - this is what we count
+            except Exception as e:
                 key = f"{type(e).__name__}"
                 outcomes["other_exceptions"] += 1
                 examples.setdefault(key, str(e)[:200])
-    return {"iterations": iterations, "seed": seed, "valid": outcomes["valid"],
-            "format_error": outcomes["format_error"], "other_exceptions": outcomes["other_exceptions"],
-            "other_examples": examples}
+    return {
+        "iterations": iterations,
+        "seed": seed,
+        "valid": outcomes["valid"],
+        "format_error": outcomes["format_error"],
+        "other_exceptions": outcomes["other_exceptions"],
+        "other_examples": examples,
+    }
 
 
 def small_database(path: Path) -> None:
@@ -107,11 +113,22 @@ def small_database(path: Path) -> None:
         imgs.append(cv2.imencode(".png", g)[1].tobytes())
         feats.append(ex(g))
     q = rng.normal(size=(4, 4))
-    write_database(path, DatabaseContent(
-        [f"seq-01/frame-{i:06d}.color.png" for i in range(4)], rng.normal(size=(4, 3)),
-        q / np.linalg.norm(q, axis=1, keepdims=True), imgs, (96, 96), encoding="png", features=feats,
-        feature_detector="sift", feature_params_json=FeatureOptions(max_features=40).params_json(),
-        calibration_json=json.dumps({"pairs": 1}), scene="fuzz"))
+    write_database(
+        path,
+        DatabaseContent(
+            [f"seq-01/frame-{i:06d}.color.png" for i in range(4)],
+            rng.normal(size=(4, 3)),
+            q / np.linalg.norm(q, axis=1, keepdims=True),
+            imgs,
+            (96, 96),
+            encoding="png",
+            features=feats,
+            feature_detector="sift",
+            feature_params_json=FeatureOptions(max_features=40).params_json(),
+            calibration_json=json.dumps({"pairs": 1}),
+            scene="fuzz",
+        ),
+    )
 
 
 def main(argv=None) -> int:
@@ -133,9 +150,11 @@ def main(argv=None) -> int:
     if a.json:
         print(json.dumps(stats))
     else:
-        print(f"{stats['iterations']} mutations of a {stats['file_bytes']}-byte .ksdb (seed {stats['seed']}): "
-              f"{stats['format_error']} DatabaseFormatError, {stats['valid']} valid reads, "
-              f"{stats['other_exceptions']} other exceptions {stats['other_examples'] or ''} ({stats['seconds']} s)")
+        print(
+            f"{stats['iterations']} mutations of a {stats['file_bytes']}-byte .ksdb (seed {stats['seed']}): "
+            f"{stats['format_error']} DatabaseFormatError, {stats['valid']} valid reads, "
+            f"{stats['other_exceptions']} other exceptions {stats['other_examples'] or ''} ({stats['seconds']} s)"
+        )
     return 1 if stats["other_exceptions"] else 0
 
 

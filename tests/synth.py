@@ -1,4 +1,5 @@
 """Tiny synthetic datasets in the real layouts, generated inside the tests (no downloads)."""
+
 from __future__ import annotations
 
 import json
@@ -25,8 +26,15 @@ def world_texture(seed: int = 0, size: int = 1400) -> np.ndarray:
         elif k == 1:
             cv2.rectangle(img, (x, y), (x + int(rng.integers(5, 60)), y + int(rng.integers(5, 60))), c, -1)
         else:
-            cv2.putText(img, str(int(rng.integers(0, 9999))), (x, y), cv2.FONT_HERSHEY_SIMPLEX,
-                        float(rng.uniform(0.5, 2.0)), c, 2)
+            cv2.putText(
+                img,
+                str(int(rng.integers(0, 9999))),
+                (x, y),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                float(rng.uniform(0.5, 2.0)),
+                c,
+                2,
+            )
     return cv2.GaussianBlur(img, (3, 3), 0)
 
 
@@ -35,7 +43,7 @@ def view(tex: np.ndarray, x: float, y: float, size=(320, 240), scale_px=200.0) -
     h, w = tex.shape[:2]
     cx = int(np.clip(w / 2 + x * scale_px, size[0] / 2, w - size[0] / 2))
     cy = int(np.clip(h / 2 + y * scale_px, size[1] / 2, h - size[1] / 2))
-    return np.ascontiguousarray(tex[cy - size[1] // 2: cy + size[1] // 2, cx - size[0] // 2: cx + size[0] // 2])
+    return np.ascontiguousarray(tex[cy - size[1] // 2 : cy + size[1] // 2, cx - size[0] // 2 : cx + size[0] // 2])
 
 
 def trajectory(n: int, seed: int, span: float = 1.0):
@@ -108,15 +116,23 @@ def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="
         helper.make_node("Add", ["z", "base"], ["pose"]),
     ]
     g = helper.make_graph(
-        nodes, "const_apr",
+        nodes,
+        "const_apr",
         [helper.make_tensor_value_info("image", TP.FLOAT, ["N", 3, size[0], size[1]])],
         [helper.make_tensor_value_info("pose", TP.FLOAT, ["N", 7])],
-        [helper.make_tensor("base", TP.FLOAT, [1, 7], p.ravel().tolist()),
-         helper.make_tensor("zero", TP.FLOAT, [], [0.0]), helper.make_tensor("ax", TP.INT64, [1], [1])],
+        [
+            helper.make_tensor("base", TP.FLOAT, [1, 7], p.ravel().tolist()),
+            helper.make_tensor("zero", TP.FLOAT, [], [0.0]),
+            helper.make_tensor("ax", TP.INT64, [1], [1]),
+        ],
     )
     m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)])
-    meta = {"architecture": "const", "preprocess": json.dumps({"rule": "resize", "size": list(size)}),
-            "pose_frame": pose_frame, "camera_axes": camera_axes}
+    meta = {
+        "architecture": "const",
+        "preprocess": json.dumps({"rule": "resize", "size": list(size)}),
+        "pose_frame": pose_frame,
+        "camera_axes": camera_axes,
+    }
     for k, v in meta.items():
         e = m.metadata_props.add()
         e.key, e.value = "ksapr." + k, v

@@ -2,13 +2,12 @@ import json
 import math
 
 import pytest
+from synth import make_7scenes, make_pose_onnx
 
+from ksapr.datasets import load_dataset
 from ksapr.device_bench.cli import main as bench_main
 from ksapr.export.dbpack import PackOptions, pack_dataset
-from ksapr.datasets import load_dataset
 from ksapr.posefile import write_poses
-
-from synth import make_7scenes, make_pose_onnx
 
 
 @pytest.fixture(scope="module")
@@ -25,8 +24,25 @@ def setup(tmp_path_factory):
 def test_bench_smoke_structure_and_finite_ratios(setup, tmp_path, capsys):
     root, d, model = setup
     out = tmp_path / "rep"
-    rc = bench_main(["--db", str(d / "s.ksdb"), "--model", str(model), "--pred", str(d / "pred.txt"),
-                     "--image-root", str(root), "--frames", "3", "--warmup", "1", "--out", str(out), "--json"])
+    rc = bench_main(
+        [
+            "--db",
+            str(d / "s.ksdb"),
+            "--model",
+            str(model),
+            "--pred",
+            str(d / "pred.txt"),
+            "--image-root",
+            str(root),
+            "--frames",
+            "3",
+            "--warmup",
+            "1",
+            "--out",
+            str(out),
+            "--json",
+        ]
+    )
     assert rc == 0
     r = json.loads(capsys.readouterr().out)
     assert set(r["stages"]) == {"paper", "fast"}
@@ -44,8 +60,21 @@ def test_bench_smoke_structure_and_finite_ratios(setup, tmp_path, capsys):
 
 def test_bench_db_images_as_queries_and_sweep(setup, capsys):
     _, d, _ = setup
-    rc = bench_main(["--db", str(d / "s.ksdb"), "--pred", str(d / "pred.txt"), "--frames", "2", "--warmup", "0",
-                     "--mode", "fast", "--sweep"])
+    rc = bench_main(
+        [
+            "--db",
+            str(d / "s.ksdb"),
+            "--pred",
+            str(d / "pred.txt"),
+            "--frames",
+            "2",
+            "--warmup",
+            "0",
+            "--mode",
+            "fast",
+            "--sweep",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "database poses" in out and "keypoints per image" in out and "SIFT ms" in out

@@ -10,15 +10,28 @@ pytest.importorskip("torch", reason="ksapr-demo trains an APR with torch (ksapr[
 @pytest.mark.slow
 def test_demo_quick_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    r = subprocess.run([sys.executable, "-m", "ksapr.demo.run", "--quick", "--out", str(out), "--json"],
-                       capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "ksapr.demo.run", "--quick", "--out", str(out), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads(r.stdout)
     scene = out / "scene" / "ksapr-room"
     assert (scene / "TrainSplit.txt").is_file() and (scene / "TestSplit.txt").is_file()
     assert list((scene / "seq-01").glob("frame-*.color.png")) and list((scene / "seq-01").glob("frame-*.pose.txt"))
-    for f in ("apr.onnx", "apr.pth", "ksapr-room.ksdb", "trajectory.png", "summary.json", "kept.txt",
-              "results_fast.jsonl", "results_paper.jsonl", "bench/bench.md"):
+    for f in (
+        "apr.onnx",
+        "apr.pth",
+        "ksapr-room.ksdb",
+        "trajectory.png",
+        "summary.json",
+        "kept.txt",
+        "results_fast.jsonl",
+        "results_paper.jsonl",
+        "bench/bench.md",
+    ):
         assert (out / f).is_file(), f
     assert (out / "unity_bundle" / "Assets" / "StreamingAssets" / "KSAPR" / "ksapr-room" / "manifest.json").is_file()
     assert s["modes_agree"] >= 0.99

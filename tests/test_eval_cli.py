@@ -48,8 +48,11 @@ def test_bad_input_exit_2_one_line(tmp_path, content, msg):
     pred.write_text(content)
     gt = tmp_path / "gt.txt"
     gt.write_text("a 0 0 0 1 0 0 0\nb 0 0 0 1 0 0 0\n")
-    r = subprocess.run([sys.executable, "-m", "ksapr.runtime.cli_eval", "--pred", str(pred), "--gt", str(gt)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "ksapr.runtime.cli_eval", "--pred", str(pred), "--gt", str(gt)],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and str(pred) in r.stderr and msg in r.stderr
     assert "Traceback" not in r.stderr
@@ -93,8 +96,19 @@ def test_runtime_imports_without_torch(tmp_path):
 @pytest.mark.parametrize("scene", sorted(PAPER_DFNET_CAMBRIDGE))
 def test_dfnet_cambridge_reproduces_paper_table4(shared_data, capsys, scene):
     base = shared_data / "hr-apr" / "DFNet" / "Cambridge" / scene
-    d = run_json(capsys, ["--pred", f"{base}_predict.txt", "--gt", f"{base}_test_gt.txt",
-                          "--train", f"{base}_train_gt.txt", "--dth", "1.5"])
+    d = run_json(
+        capsys,
+        [
+            "--pred",
+            f"{base}_predict.txt",
+            "--gt",
+            f"{base}_test_gt.txt",
+            "--train",
+            f"{base}_train_gt.txt",
+            "--dth",
+            "1.5",
+        ],
+    )
     t, r = PAPER_DFNET_CAMBRIDGE[scene]
     assert round(d["all"]["median_t"], 2) == t
     if scene == "ShopFacade":

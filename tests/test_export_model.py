@@ -44,7 +44,7 @@ def test_official_keys_and_reference_outputs(shared_data, name, tmp_path):
     d = shared_data / "official-apr"
     entries = json.loads((d / f"{name}.keys.json").read_text())["state_dict"]
     ref = np.load(d / f"{name}.ref.npz")
-    net, select = ARCHS[arch].build(ds, None)
+    net, _select = ARCHS[arch].build(ds, None)
     mine = [[k, list(v.shape), str(v.dtype).replace("torch.", "")] for k, v in net.state_dict().items()]
     assert mine == entries  # every key, shape and dtype, in order
     sd = recipe_state_dict(entries)
@@ -67,8 +67,10 @@ def test_official_keys_and_reference_outputs(shared_data, name, tmp_path):
     ckpt = tmp_path / "ckpt.pth"
     torch.save({"epoch": 3, "state_dict": {"module." + k: v for k, v in sd.items()}}, ckpt)
     out = tmp_path / f"{name}.onnx"
-    rep = export_model(ExportOptions(arch, str(ckpt), str(out), dataset=ds, quat_convention="c2w",
-                                     latency_runs=2), progress=lambda s: None)
+    rep = export_model(
+        ExportOptions(arch, str(ckpt), str(out), dataset=ds, quat_convention="c2w", latency_runs=2),
+        progress=lambda s: None,
+    )
     assert rep.rows[0].lint_ok
     x01 = ref["input"] * STD + MEAN if normalized else ref["input"]
     apr = OnnxApr(out, threads=2)
@@ -80,6 +82,7 @@ def test_official_keys_and_reference_outputs(shared_data, name, tmp_path):
         u, _, vt = np.linalg.svd(m[:, :3])
         r = u @ vt * np.sign(np.linalg.det(u @ vt))
         from ksapr.pose import matrix_to_quat
+
         t_ref, q_ref = m[None, :, 3], matrix_to_quat(r)[None]
     else:
         t_ref, q_ref = ref["pose"][:, :3], ref["pose"][:, 3:] / np.linalg.norm(ref["pose"][:, 3:])
@@ -91,12 +94,24 @@ def test_official_keys_and_reference_outputs(shared_data, name, tmp_path):
 
 def test_metadata_and_runtime_contract(tmp_path):
     out = tmp_path / "p.onnx"
-    rep = export_model(ExportOptions("posenet-resnet34", "random", str(out), dataset="cambridge", latency_runs=2),
-                       progress=lambda s: None)
+    rep = export_model(
+        ExportOptions("posenet-resnet34", "random", str(out), dataset="cambridge", latency_runs=2),
+        progress=lambda s: None,
+    )
     m = onnx.load(str(out))
     meta = {p.key: p.value for p in m.metadata_props}
-    for k in ("architecture", "input_size", "preprocess", "mean", "std", "color_order", "pose_frame",
-              "camera_axes", "version", "checkpoint_sha256"):
+    for k in (
+        "architecture",
+        "input_size",
+        "preprocess",
+        "mean",
+        "std",
+        "color_order",
+        "pose_frame",
+        "camera_axes",
+        "version",
+        "checkpoint_sha256",
+    ):
         assert "ksapr." + k in meta
     assert m.opset_import[0].version == 15
     assert [i.name for i in m.graph.input] == ["image"] and [o.name for o in m.graph.output] == ["pose"]
@@ -114,8 +129,9 @@ def test_frame_stats_bake_dataset_poses(tmp_path):
     np.savetxt(f, stats)
     base = ExportOptions("dfnet", "random", str(tmp_path / "a.onnx"), input_size=(64, 64))
     plain, _, _, _ = build_canonical(base)
-    baked, meta, _, _ = build_canonical(ExportOptions("dfnet", "random", str(tmp_path / "b.onnx"), input_size=(64, 64),
-                                                      frame_stats=str(f)))
+    baked, meta, _, _ = build_canonical(
+        ExportOptions("dfnet", "random", str(tmp_path / "b.onnx"), input_size=(64, 64), frame_stats=str(f))
+    )
     baked.net.load_state_dict(plain.net.state_dict())
     x = torch.rand(2, 3, 64, 64)
     with torch.no_grad():
@@ -138,10 +154,15 @@ def test_custom_model_and_bad_inputs(tmp_path, monkeypatch):
         "        super().__init__(); self.c = torch.nn.Conv2d(3, 8, 3, 2); self.fc = torch.nn.Linear(8, 7)\n"
         "    def forward(self, x):\n"
         "        return self.fc(self.c(x).mean((2, 3)))\n"
-        "def make():\n    return Tiny()\n")
+        "def make():\n    return Tiny()\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
-    rep = export_model(ExportOptions("mymods:make", "random", str(tmp_path / "t.onnx"), output="xyzq",
-                                     input_size=(48, 64), latency_runs=2), progress=lambda s: None)
+    rep = export_model(
+        ExportOptions(
+            "mymods:make", "random", str(tmp_path / "t.onnx"), output="xyzq", input_size=(48, 64), latency_runs=2
+        ),
+        progress=lambda s: None,
+    )
     assert rep.rows[0].lint_ok and OnnxApr(tmp_path / "t.onnx").info.preprocess.size == (48, 64)
     with pytest.raises(ModelExportError, match="--output"):
         build_canonical(ExportOptions("mymods:make", "random", "x.onnx"))
@@ -164,9 +185,11 @@ def run_cli(*args):
 
 def test_cli_errors_exit_2_and_nothing_written(tmp_path):
     out = tmp_path / "m.onnx"
-    for args, msg in ((["nope", "--weights", "random"], "unknown architecture"),
-                      (["posenet-resnet34", "--weights", str(tmp_path / "none.pth")], "no such checkpoint"),
-                      (["posenet-resnet34", "--weights", "random", "--input-size", "8", "8"], "out of range")):
+    for args, msg in (
+        (["nope", "--weights", "random"], "unknown architecture"),
+        (["posenet-resnet34", "--weights", str(tmp_path / "none.pth")], "no such checkpoint"),
+        (["posenet-resnet34", "--weights", "random", "--input-size", "8", "8"], "out of range"),
+    ):
         r = run_cli("model", *args, "--out", str(out))
         assert r.returncode == 2 and r.stderr.startswith("error: ") and msg in r.stderr, r.stderr
         assert "Traceback" not in r.stderr
@@ -174,8 +197,19 @@ def test_cli_errors_exit_2_and_nothing_written(tmp_path):
 
 
 def test_variants_int8_fp16_ort(tmp_path):
-    r = run_cli("model", "posenet-resnet34", "--weights", "random", "--out", str(tmp_path / "p.onnx"),
-                "--quantize", "int8", "--fp16", "--ort", "--json")
+    r = run_cli(
+        "model",
+        "posenet-resnet34",
+        "--weights",
+        "random",
+        "--out",
+        str(tmp_path / "p.onnx"),
+        "--quantize",
+        "int8",
+        "--fp16",
+        "--ort",
+        "--json",
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     rows = {x["variant"]: x for x in d["rows"]}

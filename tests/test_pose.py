@@ -3,8 +3,17 @@ import pytest
 
 from ksapr.errors import PoseError
 from ksapr.pose import (
-    Pose, convert_camera_axes, matrix_to_pose, matrix_to_quat, normalize_quat, pose_to_matrix,
-    quat_conjugate, quat_multiply, quat_to_matrix, rotation_error_deg, translation_error,
+    Pose,
+    convert_camera_axes,
+    matrix_to_pose,
+    matrix_to_quat,
+    normalize_quat,
+    pose_to_matrix,
+    quat_conjugate,
+    quat_multiply,
+    quat_to_matrix,
+    rotation_error_deg,
+    translation_error,
 )
 
 

@@ -99,8 +99,12 @@ def test_bad_input():
 
 @pytest.mark.parametrize(
     "apr, ds, scene, dth",
-    [("DFNet", "Cambridge", "KingsCollege", 1.5), ("MS-Transformer", "Cambridge", "ShopFacade", 1.0),
-     ("DFNet", "7Scenes", "heads", 0.2), ("MS-Transformer", "7Scenes", "stairs", 0.1)],
+    [
+        ("DFNet", "Cambridge", "KingsCollege", 1.5),
+        ("MS-Transformer", "Cambridge", "ShopFacade", 1.0),
+        ("DFNet", "7Scenes", "heads", 0.2),
+        ("MS-Transformer", "7Scenes", "stairs", 0.1),
+    ],
 )
 def test_fast_equals_literal_on_real_predictions(shared_data, apr, ds, scene, dth):
     base = shared_data / "hr-apr" / apr / ds / scene

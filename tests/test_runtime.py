@@ -3,9 +3,10 @@ import json
 import cv2
 import numpy as np
 import pytest
+from synth import make_7scenes, make_pose_onnx
 
-from ksapr.errors import ConventionMismatchError, KsaprError
 from ksapr.datasets import load_dataset
+from ksapr.errors import ConventionMismatchError, KsaprError
 from ksapr.export.dbpack import PackOptions, pack_dataset
 from ksapr.pose import Pose, pose_to_matrix
 from ksapr.posefile import PoseSet, read_poses, write_poses
@@ -13,12 +14,10 @@ from ksapr.runtime.cli import run_main
 from ksapr.runtime.database import open_database
 from ksapr.runtime.features import FeatureExtractor
 from ksapr.runtime.matching import BFMatcher, GemmMatcher, fused_kernel_status
-
-FUSED = fused_kernel_status() == "available"
-from ksapr.runtime.selector import KeyframeSelector, SelectorOptions, STAGES
+from ksapr.runtime.selector import STAGES, KeyframeSelector, SelectorOptions
 from ksapr.runtime.tracking import Tracker, bridge
 
-from synth import make_7scenes, make_pose_onnx
+FUSED = fused_kernel_status() == "available"
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +91,9 @@ def test_onnx_source_invalid_pose_and_conventions(scene, tmp_path):
             assert r.db_index == 3 and "apr_preprocess" in r.timings and r.matches is not None
         with KeyframeSelector(SelectorOptions(db, model=nan, mode=mode)) as s:
             assert s.process(img, "x").reason == "invalid_pose"
-    other = make_pose_onnx(tmp_path / "o.onnx", p, pose_frame=frame, camera_axes="opengl" if axes == "opencv" else "opencv")
+    other = make_pose_onnx(
+        tmp_path / "o.onnx", p, pose_frame=frame, camera_axes="opengl" if axes == "opencv" else "opencv"
+    )
     with pytest.raises(ConventionMismatchError, match="camera axes"):
         KeyframeSelector(SelectorOptions(db, model=other))
     KeyframeSelector(SelectorOptions(db, model=other, allow_convention_mismatch=True)).close()
@@ -183,10 +184,27 @@ def test_gemm_falls_back_to_onnxruntime_without_the_kernel(monkeypatch):
 
 
 def test_ksapr_run_cli(scene, tmp_path, capsys):
-    root, db, gt, pred, test = scene
+    root, db, gt, pred, _test = scene
     out, kept = tmp_path / "r.jsonl", tmp_path / "kept.txt"
-    rc = run_main(["--db", str(db), "--pred", str(pred), "--image-root", str(root), "--gt", str(gt),
-                   "--out", str(out), "--kept", str(kept), "--json", "--mode", "paper"])
+    rc = run_main(
+        [
+            "--db",
+            str(db),
+            "--pred",
+            str(pred),
+            "--image-root",
+            str(root),
+            "--gt",
+            str(gt),
+            "--out",
+            str(out),
+            "--kept",
+            str(kept),
+            "--json",
+            "--mode",
+            "paper",
+        ]
+    )
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
     assert set(s) >= {"all", "kept", "keyframe_ratio", "timings_ms"}
@@ -249,14 +267,47 @@ def test_fox_photos(shared_data, tmp_path, capsys):
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     write_poses(tmp_path / "disp.txt", PoseSet(query.names, query.t + 2.0 * v, query.q))
     from ksapr.export.cli import main as export_main
-    assert export_main(["db", str(shared_data / "fox"), "--layout", "posefile", "--poses", str(tmp_path / "train.txt"),
-                        "--out", str(tmp_path / "fox.ksdb"), "--dth", "1.0", "--gamma", "30", "--quiet"]) == 0
+
+    assert (
+        export_main(
+            [
+                "db",
+                str(shared_data / "fox"),
+                "--layout",
+                "posefile",
+                "--poses",
+                str(tmp_path / "train.txt"),
+                "--out",
+                str(tmp_path / "fox.ksdb"),
+                "--dth",
+                "1.0",
+                "--gamma",
+                "30",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     ratios = {}
     for mode in ("paper", "fast"):
         for case in ("gt", "disp"):
-            assert run_main(["--db", str(tmp_path / "fox.ksdb"), "--pred", str(tmp_path / f"{case}.txt"),
-                             "--image-root", str(shared_data / "fox"), "--mode", mode, "--json"]) == 0
+            assert (
+                run_main(
+                    [
+                        "--db",
+                        str(tmp_path / "fox.ksdb"),
+                        "--pred",
+                        str(tmp_path / f"{case}.txt"),
+                        "--image-root",
+                        str(shared_data / "fox"),
+                        "--mode",
+                        mode,
+                        "--json",
+                    ]
+                )
+                == 0
+            )
             ratios[mode, case] = json.loads(capsys.readouterr().out)["keyframe_ratio"]
     assert ratios["paper", "gt"] == ratios["fast", "gt"] == 1.0
     assert ratios["paper", "disp"] == ratios["fast", "disp"] < 0.5

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+from synth import make_7scenes, make_pose_onnx
 
 from ksapr.datasets import load_dataset
 from ksapr.errors import BundleError
@@ -17,12 +18,12 @@ from ksapr.unity_bridge import bundle as bundle_mod
 from ksapr.unity_bridge.bundle import SCHEMA, SCRIPTS, TEMPLATES, build_bundle, verify_bundle
 from ksapr.unity_bridge.pose_conversion import dataset_to_unity
 
-from synth import make_7scenes, make_pose_onnx
-
 MCS, MONO = shutil.which("mcs"), shutil.which("mono")
 STUBS = __import__("pathlib").Path(__file__).parent / "unity_stubs" / "UnityStubs.cs"
 CHECK = __import__("pathlib").Path(__file__).parent / "csharp" / "KsAprCheck.cs"
-needs_mono = pytest.mark.skipif(not (MCS and MONO), reason="mono-mcs / mono-runtime not installed (.ci/run installs them)")
+needs_mono = pytest.mark.skipif(
+    not (MCS and MONO), reason="mono-mcs / mono-runtime not installed (.ci/run installs them)"
+)
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +32,11 @@ def packed(tmp_path_factory):
     d = tmp_path_factory.mktemp("u")
     ds = load_dataset(root)
     pack_dataset(ds, d / "lab.ksdb", PackOptions(d_th=0.3, progress=False))
-    pack_dataset(ds, d / "lab16.ksdb", PackOptions(d_th=0.3, progress=False, keypoint_dtype="float16",
-                                                    features=FeatureOptions(max_features=300)))
+    pack_dataset(
+        ds,
+        d / "lab16.ksdb",
+        PackOptions(d_th=0.3, progress=False, keypoint_dtype="float16", features=FeatureOptions(max_features=300)),
+    )
     with open_database(d / "lab.ksdb") as db:
         pose = np.concatenate([db.positions[2], db.rotations[2]])
         frame, axes = db.metadata["pose_frame"], db.metadata["camera_axes"]
@@ -85,8 +89,9 @@ def test_verify_cli_exit_2_and_manifest_mismatch(packed, tmp_path):
     man = json.loads(mp.read_text())
     man["params"]["gamma"] = 99
     mp.write_text(json.dumps(man))
-    r = subprocess.run([sys.executable, "-m", "ksapr.export.cli", "unity", "--verify", str(out)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "ksapr.export.cli", "unity", "--verify", str(out)], capture_output=True, text=True
+    )
     assert r.returncode == 2 and "manifest 'params' does not match" in r.stderr and r.stderr.count("\n") == 1
 
 
@@ -134,12 +139,25 @@ def test_csharp_scripts_compile_against_unity_stubs(packed, tmp_path):
     d, model = packed
     out = tmp_path / "b"
     build_bundle(str(model), str(d / "lab.ksdb"), str(out), warn=lambda s: None)
-    r = subprocess.run([MCS, "-target:library", f"-out:{tmp_path / 'stubs.dll'}", str(STUBS)], capture_output=True, text=True)
+    r = subprocess.run(
+        [MCS, "-target:library", f"-out:{tmp_path / 'stubs.dll'}", str(STUBS)], capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     scripts = [str(out / "Assets/KSAPR/Scripts" / s) for s in SCRIPTS]
-    r = subprocess.run([MCS, "-target:library", "-warnaserror+", "-nowarn:162", "-define:UNITY_5_3_OR_NEWER",
-                        f"-r:{tmp_path / 'stubs.dll'}", f"-out:{tmp_path / 'ksapr.dll'}", *scripts],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            MCS,
+            "-target:library",
+            "-warnaserror+",
+            "-nowarn:162",
+            "-define:UNITY_5_3_OR_NEWER",
+            f"-r:{tmp_path / 'stubs.dll'}",
+            f"-out:{tmp_path / 'ksapr.dll'}",
+            *scripts,
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
 
 
@@ -162,8 +180,13 @@ def test_csharp_reader_retrieval_conversion_match_python(packed, tmp_path, dbnam
     rng = np.random.default_rng(1)
     with open_database(d / dbname) as db:
         pos, rot = np.array(db.positions), np.array(db.rotations)
-        q = np.concatenate([pos[rng.integers(0, db.n, 40)] + rng.normal(scale=0.2, size=(40, 3)),
-                            rot[rng.integers(0, db.n, 40)] + rng.normal(scale=0.3, size=(40, 4))], 1)
+        q = np.concatenate(
+            [
+                pos[rng.integers(0, db.n, 40)] + rng.normal(scale=0.2, size=(40, 3)),
+                rot[rng.integers(0, db.n, 40)] + rng.normal(scale=0.3, size=(40, 4)),
+            ],
+            1,
+        )
         q[::7, :3] += 3.0  # some queries retrieve nothing
         rc, outp = run_check(tmp_path, d / dbname, q)
         assert rc == 0, outp
@@ -202,7 +225,23 @@ def test_fox_posenet_bundle(shared_data, tmp_path):
 
     ds = load_dataset(shared_data / "fox")
     pack_dataset(ds, tmp_path / "fox.ksdb", PackOptions(d_th=1.0, progress=False))
-    assert export_main(["model", "posenet-resnet34", "--weights", "random", "--out", str(tmp_path / "pn.onnx"),
-                        "--camera-axes", "opengl", "--pose-frame", ds.pose_frame, "--json"]) == 0
+    assert (
+        export_main(
+            [
+                "model",
+                "posenet-resnet34",
+                "--weights",
+                "random",
+                "--out",
+                str(tmp_path / "pn.onnx"),
+                "--camera-axes",
+                "opengl",
+                "--pose-frame",
+                ds.pose_frame,
+                "--json",
+            ]
+        )
+        == 0
+    )
     build_bundle(str(tmp_path / "pn.onnx"), str(tmp_path / "fox.ksdb"), str(tmp_path / "b"), warn=lambda s: None)
     assert verify_bundle(str(tmp_path / "b"))["unity_compatible"] is True

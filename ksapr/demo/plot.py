@@ -1,5 +1,8 @@
 """Top-view trajectory plot like the paper's Fig. 6, drawn with OpenCV (no plotting dependency)."""
+
 from __future__ import annotations
+
+import itertools
 
 import cv2
 import numpy as np
@@ -21,7 +24,7 @@ def trajectory_plot(path, room_size, train_t, test_gt_t, pred_t, keyframe, title
     cv2.rectangle(img, px((0, 0, 0)), px((w, 0, d)), (0, 0, 0), 2)
     for p in train_t:
         cv2.circle(img, px(p), 2, GREEN, -1, cv2.LINE_AA)
-    for a, b in zip(test_gt_t[:-1], test_gt_t[1:]):
+    for a, b in itertools.pairwise(test_gt_t):
         if np.linalg.norm(a - b) < 0.5:
             cv2.line(img, px(a), px(b), GRAY, 1, cv2.LINE_AA)
     for p, k in zip(pred_t, keyframe):
@@ -31,13 +34,17 @@ def trajectory_plot(path, room_size, train_t, test_gt_t, pred_t, keyframe, title
         if k:
             cv2.circle(img, px(p), 3, BLUE, -1, cv2.LINE_AA)
     y = H - 18
-    for label, col, x in (("training", GREEN, 10), ("test ground truth", GRAY, 110), ("keyframes (pred.)", BLUE, 270),
-                          ("filtered (pred.)", RED, 430)):
+    for label, col, x in (
+        ("training", GREEN, 10),
+        ("test ground truth", GRAY, 110),
+        ("keyframes (pred.)", BLUE, 270),
+        ("filtered (pred.)", RED, 430),
+    ):
         cv2.circle(img, (x + 5, y - 4), 5, col, -1)
         cv2.putText(img, label, (x + 14, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     if title:
         cv2.putText(img, title, (m, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-    ok, buf = cv2.imencode(".png", img)
+    _ok, buf = cv2.imencode(".png", img)
     from ksapr.io import atomic_write_bytes
 
     atomic_write_bytes(path, buf.tobytes())

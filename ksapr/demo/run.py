@@ -1,5 +1,6 @@
 """``ksapr-demo``: render → train → export ONNX → pack .ksdb (γ calibrated) → run paper and fast →
 paper table → short ksapr-bench → Fig. 6-style plot → Unity bundle, all under ``--out``."""
+
 from __future__ import annotations
 
 import argparse
@@ -33,8 +34,9 @@ class DemoConfig:
 
 DEMO_CONFIGS = {
     "default": DemoConfig(train_frames=150, test_frames=60, train_seconds=115, max_epochs=40),
-    "quick": DemoConfig(train_frames=60, test_frames=24, train_seconds=30, max_epochs=20, calibration_pairs=80,
-                        bench_frames=3),
+    "quick": DemoConfig(
+        train_frames=60, test_frames=24, train_seconds=30, max_epochs=20, calibration_pairs=80, bench_frames=3
+    ),
 }
 
 
@@ -45,7 +47,9 @@ def _loop(n, center, radius, height, look, phase=0.0, jitter=0.0, rng=None, turn
     out = []
     for i in range(n):
         s = phase + 2 * np.pi * i / n
-        p = np.array([center[0] + radius[0] * np.cos(s), height + 0.1 * np.sin(3 * s), center[1] + radius[1] * np.sin(s)])
+        p = np.array(
+            [center[0] + radius[0] * np.cos(s), height + 0.1 * np.sin(3 * s), center[1] + radius[1] * np.sin(s)]
+        )
         if jitter and rng is not None:
             p = p + rng.normal(scale=jitter, size=3) * [1, 0.3, 1]
         out.append(look_at(p, look(s * turn, p)))
@@ -75,6 +79,7 @@ def trajectories(cfg: DemoConfig, seed: int):
 
 
 def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = True, log=print) -> dict:
+    import torch
     from tqdm import tqdm
 
     from ksapr.datasets import load_dataset
@@ -89,8 +94,6 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     from ksapr.runtime.selector import KeyframeSelector, SelectorOptions
     from ksapr.runtime.summary import summarize
     from ksapr.unity_bridge.bundle import build_bundle
-
-    import torch
 
     cfg = DEMO_CONFIGS["quick" if quick else "default"]
     out = Path(out)
@@ -114,8 +117,9 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     tr = load_dataset(data, split="train")
     te = load_dataset(data, split="test")
     t1 = time.perf_counter()
-    net, info = train_apr(load_images(tr.paths), tr.poses.t, tr.poses.q, cfg.train_seconds, cfg.max_epochs, seed,
-                          progress=progress)
+    net, info = train_apr(
+        load_images(tr.paths), tr.poses.t, tr.poses.q, cfg.train_seconds, cfg.max_epochs, seed, progress=progress
+    )
     times["train"] = time.perf_counter() - t1
     ckpt = out / "apr.pth"
     torch.save(net.state_dict(), ckpt)
@@ -123,16 +127,35 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
 
     # 3. Export through the ksapr-export model code path.
     t1 = time.perf_counter()
-    rep = export_model(ExportOptions("ksapr-tiny", str(ckpt), str(out / "apr.onnx"), dataset="7scenes",
-                                     parity_images=[str(p) for p in te.paths[:4]], latency_runs=5),
-                       progress=lambda s: None)
+    rep = export_model(
+        ExportOptions(
+            "ksapr-tiny",
+            str(ckpt),
+            str(out / "apr.onnx"),
+            dataset="7scenes",
+            parity_images=[str(p) for p in te.paths[:4]],
+            latency_runs=5,
+        ),
+        progress=lambda s: None,
+    )
     times["export"] = time.perf_counter() - t1
 
     # 4. Database with γ calibration.
     t1 = time.perf_counter()
-    pack = pack_dataset(tr, out / f"{SCENE}.ksdb", PackOptions(d_th=cfg.d_th, gamma=None, ratio=cfg.ratio, calibrate=True,
-                                                                calibration_pairs=cfg.calibration_pairs, seed=seed,
-                                                                workers=2, progress=progress))
+    pack = pack_dataset(
+        tr,
+        out / f"{SCENE}.ksdb",
+        PackOptions(
+            d_th=cfg.d_th,
+            gamma=None,
+            ratio=cfg.ratio,
+            calibrate=True,
+            calibration_pairs=cfg.calibration_pairs,
+            seed=seed,
+            workers=2,
+            progress=progress,
+        ),
+    )
     times["pack"] = time.perf_counter() - t1
     log(pack.line())
 
@@ -141,8 +164,12 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     results = {}
     for mode in ("paper", "fast"):
         with KeyframeSelector(SelectorOptions(out / f"{SCENE}.ksdb", model=out / "apr.onnx", mode=mode)) as sel:
-            rs = [sel.process_file(p, n) for n, p in
-                  tqdm(list(zip(te.names, te.paths)), desc=f"KS-APR {mode}", disable=not progress, leave=False)]
+            rs = [
+                sel.process_file(p, n)
+                for n, p in tqdm(
+                    list(zip(te.names, te.paths)), desc=f"KS-APR {mode}", disable=not progress, leave=False
+                )
+            ]
         results[mode] = rs
         atomic_write_text(out / f"results_{mode}.jsonl", "".join(json.dumps(r.to_dict()) + "\n" for r in rs))
     times["runtime"] = time.perf_counter() - t1
@@ -155,19 +182,36 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
 
     # 6. A short ksapr-bench.
     t1 = time.perf_counter()
-    write_poses(out / "bench_pred.txt", PoseSet([r.name for r in fast if r.t], [r.t for r in fast if r.t],
-                                                [r.q for r in fast if r.t]))
-    bench = run_bench(BenchOptions(str(out / f"{SCENE}.ksdb"), str(out / "apr.onnx"), str(out / "bench_pred.txt"),
-                                   str(data), frames=cfg.bench_frames, warmup=1, progress=False))
+    write_poses(
+        out / "bench_pred.txt",
+        PoseSet([r.name for r in fast if r.t], [r.t for r in fast if r.t], [r.q for r in fast if r.t]),
+    )
+    bench = run_bench(
+        BenchOptions(
+            str(out / f"{SCENE}.ksdb"),
+            str(out / "apr.onnx"),
+            str(out / "bench_pred.txt"),
+            str(data),
+            frames=cfg.bench_frames,
+            warmup=1,
+            progress=False,
+        )
+    )
     write_reports(bench, out / "bench")
     times["bench"] = time.perf_counter() - t1
 
     # 7. Plot (Fig. 6 style) and 8. Unity bundle.
     pred = np.array([r.t if r.t else [np.nan] * 3 for r in fast])
     ok = ~np.isnan(pred[:, 0])
-    trajectory_plot(out / "trajectory.png", room.size, tr.poses.t, te.poses.t, pred[ok],
-                    [r.keyframe for r, k in zip(fast, ok) if k],
-                    title=f"KS-APR demo: {sum(r.keyframe for r in fast)}/{len(fast)} keyframes")
+    trajectory_plot(
+        out / "trajectory.png",
+        room.size,
+        tr.poses.t,
+        te.poses.t,
+        pred[ok],
+        [r.keyframe for r, k in zip(fast, ok) if k],
+        title=f"KS-APR demo: {sum(r.keyframe for r in fast)}/{len(fast)} keyframes",
+    )
     t1 = time.perf_counter()
     build_bundle(str(out / "apr.onnx"), str(out / f"{SCENE}.ksdb"), str(out / "unity_bundle"), warn=log)
     times["bundle"] = time.perf_counter() - t1
@@ -177,27 +221,51 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     # percentiles of the far-pair distribution.
     gamma_sweep = []
     cal = pack.calibration or {}
-    for label, g in (("calibrated (max)", pack.gamma), ("p99", cal.get("p99")), ("p90", cal.get("p90")),
-                     ("p50", cal.get("p50"))):
+    for label, g in (
+        ("calibrated (max)", pack.gamma),
+        ("p99", cal.get("p99")),
+        ("p90", cal.get("p90")),
+        ("p50", cal.get("p50")),
+    ):
         if g is None:
             continue
         keep = [r for r in fast if r.matches is not None and r.matches >= g]
         acc = summarize(keep, te.poses)["all"] if keep else None
-        gamma_sweep.append({"gamma": label, "value": float(g), "keyframe_ratio": len(keep) / len(fast),
-                            "median_t": acc["median_t"] if acc else None, "median_r": acc["median_r"] if acc else None,
-                            "medium": acc["medium"] if acc else None})
+        gamma_sweep.append(
+            {
+                "gamma": label,
+                "value": float(g),
+                "keyframe_ratio": len(keep) / len(fast),
+                "median_t": acc["median_t"] if acc else None,
+                "median_r": acc["median_r"] if acc else None,
+                "medium": acc["medium"] if acc else None,
+            }
+        )
     per_seq = {}
     for s in test:
         rs = [r for r in fast if r.name.startswith(f"seq-{s:02d}/")]
         per_seq[f"seq-{s:02d}"] = {"frames": len(rs), "keyframes": sum(r.keyframe for r in rs)}
     summary = {
-        "all": summ["fast"]["all"], "kept": summ["fast"]["kept"], "keyframe_ratio": summ["fast"]["keyframe_ratio"],
-        "reasons": summ["fast"]["reasons"], "paper_mode": {k: summ["paper"][k] for k in ("all", "kept", "keyframe_ratio")},
-        "modes_agree": agree, "per_test_sequence": per_seq, "gamma_sweep": gamma_sweep, "d_th": cfg.d_th, "gamma": pack.gamma,
-        "calibration": pack.calibration, "apr_training": info, "export": rep.to_dict()["rows"][0],
-        "bench": {"added_latency_ratio": bench.get("added_latency_ratio"),
-                  "end_to_end_ms": {m: v["median"] for m, v in bench["end_to_end"].items()}},
-        "timings_s": times, "config": "quick" if quick else "default", "seed": seed,
+        "all": summ["fast"]["all"],
+        "kept": summ["fast"]["kept"],
+        "keyframe_ratio": summ["fast"]["keyframe_ratio"],
+        "reasons": summ["fast"]["reasons"],
+        "paper_mode": {k: summ["paper"][k] for k in ("all", "kept", "keyframe_ratio")},
+        "modes_agree": agree,
+        "per_test_sequence": per_seq,
+        "gamma_sweep": gamma_sweep,
+        "d_th": cfg.d_th,
+        "gamma": pack.gamma,
+        "calibration": pack.calibration,
+        "apr_training": info,
+        "export": rep.to_dict()["rows"][0],
+        "bench": {
+            "added_latency_ratio": bench.get("added_latency_ratio"),
+            "end_to_end_ms": {m: v["median"] for m, v in bench["end_to_end"].items()},
+        },
+        "timings_s": times,
+        "config": "quick" if quick else "default",
+        "seed": seed,
         "files": sorted(str(p.relative_to(out)) for p in out.iterdir()),
     }
     atomic_write_text(out / "summary.json", json.dumps(json.loads(dumps(summary)), indent=1) + "\n")
@@ -211,24 +279,35 @@ def format_summary(s: dict, out: Path) -> str:
         f"test frames {a['n']}",
         accuracy_table([("all frames", a), ("keyframes", k)]),
         f"keyframe ratio {s['keyframe_ratio']:.3f}; paper and fast modes agree on {100 * s['modes_agree']:.0f}% of decisions",
-        "per test sequence (keyframes/frames): " + ", ".join(
-            f"{q} {v['keyframes']}/{v['frames']}" for q, v in s["per_test_sequence"].items())
+        "per test sequence (keyframes/frames): "
+        + ", ".join(f"{q} {v['keyframes']}/{v['frames']}" for q, v in s["per_test_sequence"].items())
         + "  (04 revisits training, 05 leaves it, 06 revisits with a changed object)",
     ]
     if a["median_t"] and k["median_t"] is not None:
-        lines.append(f"median translation error {a['median_t']:.3f} → {k['median_t']:.3f} m "
-                     f"({100 * (k['median_t'] / a['median_t'] - 1):+.0f}%), rotation {a['median_r']:.2f} → {k['median_r']:.2f}° "
-                     f"({100 * (k['median_r'] / a['median_r'] - 1):+.0f}%); (0.5 m, 5°) share {a['medium']:.1f} → {k['medium']:.1f}%")
-    lines.append("γ trade-off (same run, from the recorded match counts): " + "; ".join(
-        f"{g['gamma']} γ={g['value']:.0f}: keyframes {100 * g['keyframe_ratio']:.0f}%, median "
-        + ("-" if g["median_t"] is None else f"{g['median_t']:.3f} m / {g['median_r']:.2f}°") for g in s["gamma_sweep"]))
+        lines.append(
+            f"median translation error {a['median_t']:.3f} → {k['median_t']:.3f} m "
+            f"({100 * (k['median_t'] / a['median_t'] - 1):+.0f}%), rotation {a['median_r']:.2f} → {k['median_r']:.2f}° "
+            f"({100 * (k['median_r'] / a['median_r'] - 1):+.0f}%); (0.5 m, 5°) share {a['medium']:.1f} → {k['medium']:.1f}%"
+        )
+    lines.append(
+        "γ trade-off (same run, from the recorded match counts): "
+        + "; ".join(
+            f"{g['gamma']} γ={g['value']:.0f}: keyframes {100 * g['keyframe_ratio']:.0f}%, median "
+            + ("-" if g["median_t"] is None else f"{g['median_t']:.3f} m / {g['median_r']:.2f}°")
+            for g in s["gamma_sweep"]
+        )
+    )
     b = s["bench"]
-    lines.append(f"ksapr-bench: end to end {b['end_to_end_ms'].get('paper', 0):.1f} ms (paper) / "
-                 f"{b['end_to_end_ms'].get('fast', 0):.1f} ms (fast)")
+    lines.append(
+        f"ksapr-bench: end to end {b['end_to_end_ms'].get('paper', 0):.1f} ms (paper) / "
+        f"{b['end_to_end_ms'].get('fast', 0):.1f} ms (fast)"
+    )
     t = s["timings_s"]
     lines.append("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
-    lines.append(f"wrote under {out}: scene/ (7-Scenes layout), apr.pth, apr.onnx, {SCENE}.ksdb, results_paper.jsonl, "
-                 "results_fast.jsonl, kept.txt, test_gt.txt, bench/, trajectory.png, unity_bundle/, summary.json")
+    lines.append(
+        f"wrote under {out}: scene/ (7-Scenes layout), apr.pth, apr.onnx, {SCENE}.ksdb, results_paper.jsonl, "
+        "results_fast.jsonl, kept.txt, test_gt.txt, bench/, trajectory.png, unity_bundle/, summary.json"
+    )
     return "\n".join(lines)
 
 
@@ -245,7 +324,9 @@ def main(argv=None) -> int:
     except ImportError:
         from ksapr.errors import KsaprError
 
-        raise KsaprError("ksapr-demo trains an APR and needs torch: pip install -c constraints.txt -e '.[export]'") from None
+        raise KsaprError(
+            "ksapr-demo trains an APR and needs torch: pip install -c constraints.txt -e '.[export]'"
+        ) from None
     out = Path(a.out)
     s = run_demo(out, a.quick, a.seed, progress=not a.json, log=(lambda m: None) if a.json else print)
     print(dumps(s) if a.json else format_summary(s, out))

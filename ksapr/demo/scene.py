@@ -5,6 +5,7 @@ seeded SIFT-rich textures (shapes, text, noise).  A pinhole camera renders each 
 from texture to image, clipped to the near plane, with a per-pixel depth test.  Poses are
 camera-to-world with OpenCV camera axes (x right, y down, z forward), as 7-Scenes stores them.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -12,7 +13,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 
 NEAR = 0.05
 
@@ -49,7 +49,14 @@ def make_texture(rng: np.random.Generator, w: int, h: int, hue: int) -> np.ndarr
             pts = (rng.integers(-s, s, (3, 2)) + [x, y]).astype(np.int32)
             cv2.fillPoly(img, [pts], c, cv2.LINE_AA)
         elif k == 3:
-            cv2.line(img, (x, y), (x + int(rng.integers(-3 * s, 3 * s)), y + int(rng.integers(-3 * s, 3 * s))), c, 2, cv2.LINE_AA)
+            cv2.line(
+                img,
+                (x, y),
+                (x + int(rng.integers(-3 * s, 3 * s)), y + int(rng.integers(-3 * s, 3 * s))),
+                c,
+                2,
+                cv2.LINE_AA,
+            )
         else:
             txt = "".join(chr(int(v)) for v in rng.integers(65, 91, int(rng.integers(2, 6))))
             cv2.putText(img, txt, (x, y), fonts[int(rng.integers(0, 3))], s / 14, c, 2, cv2.LINE_AA)
@@ -57,7 +64,7 @@ def make_texture(rng: np.random.Generator, w: int, h: int, hue: int) -> np.ndarr
 
 
 def _box(rng, center, size, hue, px_per_m) -> list[Quad]:
-    cx, cy, cz = center
+    cx, _cy, cz = center
     sx, sy, sz = size  # y is up in world (world: x east, y up, z north); floor at y = 0
     x0, x1, z0, z1, y1 = cx - sx / 2, cx + sx / 2, cz - sz / 2, cz + sz / 2, sy
     faces = [
@@ -94,12 +101,16 @@ def make_room(seed: int = 0, size=(6.0, 3.0, 5.0), px_per_m: int = 170) -> Room:
         ([0, 0, 0], [w, 0, 0], [0, 0, d]),  # floor
         ([0, h, d], [w, 0, 0], [0, 0, -d]),  # ceiling
     ]
-    for k, (o, u, v) in enumerate(spec):
+    for o, u, v in spec:
         u, v = np.array(u, float), np.array(v, float)
         tw, th = int(np.linalg.norm(u) * px_per_m), int(np.linalg.norm(v) * px_per_m)
         quads.append(Quad(np.array(o, float), u, v, make_texture(rng, tw, th, int(rng.integers(0, 180)))))
-    boxes = [((1.2, 0, 1.2), (0.8, 0.9, 0.6)), ((4.6, 0, 3.8), (1.0, 0.7, 0.8)), ((3.0, 0, 2.6), (0.6, 1.2, 0.6)),
-             ((1.0, 0, 4.0), (1.4, 0.5, 0.5))]
+    boxes = [
+        ((1.2, 0, 1.2), (0.8, 0.9, 0.6)),
+        ((4.6, 0, 3.8), (1.0, 0.7, 0.8)),
+        ((3.0, 0, 2.6), (0.6, 1.2, 0.6)),
+        ((1.0, 0, 4.0), (1.4, 0.5, 0.5)),
+    ]
     room = Room(quads, size)
     for i, (c, s) in enumerate(boxes):
         b = _box(rng, c, s, int(rng.integers(0, 180)), px_per_m)
@@ -113,8 +124,12 @@ def changed_room(room: Room, seed: int) -> Room:
     """The same room with one object re-textured (the 'changed object' test case)."""
     rng = np.random.default_rng(seed + 1000)
     ids = {id(q) for q in room.changed}
-    quads = [Quad(q.origin, q.u, q.v, make_texture(rng, q.texture.shape[1], q.texture.shape[0], int(rng.integers(0, 180))))
-             if id(q) in ids else q for q in room.quads]
+    quads = [
+        Quad(q.origin, q.u, q.v, make_texture(rng, q.texture.shape[1], q.texture.shape[0], int(rng.integers(0, 180))))
+        if id(q) in ids
+        else q
+        for q in room.quads
+    ]
     return Room(quads, room.size)
 
 
@@ -170,8 +185,9 @@ def render(room: Room, c2w: np.ndarray, cam: Camera = Camera()) -> np.ndarray:
         # Texture pixel (x, y) ↦ plane point O + (x/tw)·U + (y/th)·V ↦ image: an exact homography.
         uc, vc = w2c[:3, :3] @ q.u, w2c[:3, :3] @ q.v
         H = K @ np.column_stack([uc, vc, cc[0]]) @ np.diag([1.0 / tw, 1.0 / th, 1.0])
-        warped = cv2.warpPerspective(q.texture, H, (cam.width, cam.height), flags=cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_REPLICATE)
+        warped = cv2.warpPerspective(
+            q.texture, H, (cam.width, cam.height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         mask = np.zeros((cam.height, cam.width), np.uint8)
         cv2.fillConvexPoly(mask, np.round(pix * 16).astype(np.int32), 1, cv2.LINE_8, 4)
         # Depth of the plane along each pixel ray: z = (n·p0) / (n·r).
@@ -199,8 +215,9 @@ def _clip_near(cc, uv):
     return out
 
 
-def write_7scenes(root: Path, sequences: dict[int, list[np.ndarray]], train: list[int], test: list[int],
-                  render_fn, progress=None) -> None:
+def write_7scenes(
+    root: Path, sequences: dict[int, list[np.ndarray]], train: list[int], test: list[int], render_fn, progress=None
+) -> None:
     """``sequences``: seq number → list of 4×4 camera-to-world poses; ``render_fn(seq, c2w)`` → image."""
     root.mkdir(parents=True, exist_ok=True)
     (root / "TrainSplit.txt").write_text("".join(f"sequence{s}\n" for s in train))

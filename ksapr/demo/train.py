@@ -1,4 +1,5 @@
 """Train the demo's small APR (``ksapr-tiny``) on CPU, seeded, time-bounded, with a progress bar."""
+
 from __future__ import annotations
 
 import time
@@ -16,8 +17,16 @@ def load_images(paths, size=(96, 128)) -> np.ndarray:
     return np.concatenate([rule.apply(cv2.imread(str(p), cv2.IMREAD_COLOR)) for p in paths])
 
 
-def train_apr(images: np.ndarray, t: np.ndarray, q: np.ndarray, seconds: float = 100.0, max_epochs: int = 200,
-              seed: int = 0, beta: float = 2.0, progress: bool = True):
+def train_apr(
+    images: np.ndarray,
+    t: np.ndarray,
+    q: np.ndarray,
+    seconds: float = 100.0,
+    max_epochs: int = 200,
+    seed: int = 0,
+    beta: float = 2.0,
+    progress: bool = True,
+):
     """AdamW on L1(position) + β·L1(unit quaternion), light colour jitter, cosine learning rate over
     ``max_epochs`` (seeded, so a run is repeatable); ``seconds`` is a safety cap that stops early on a
     slow machine (the summary reports the epochs done)."""
@@ -47,14 +56,15 @@ def train_apr(images: np.ndarray, t: np.ndarray, q: np.ndarray, seconds: float =
         perm = torch.from_numpy(rng.permutation(n))
         losses = []
         for i in range(0, n, bs):
-            idx = perm[i:i + bs]
+            idx = perm[i : i + bs]
             xb = x[idx]
             jitter = torch.from_numpy(rng.uniform(0.85, 1.15, (len(idx), 3, 1, 1)).astype(np.float32))
             xb = (xb * jitter).clamp(0, 1)
             out = net(xb)
             qh = out[:, 3:] / out[:, 3:].norm(dim=1, keepdim=True).clamp_min(1e-8)
-            loss = ((out[:, :3] - tt[idx]) / torch.tensor(scale, dtype=torch.float32)).abs().mean() + \
-                beta * (qh - qq[idx]).abs().mean()
+            loss = ((out[:, :3] - tt[idx]) / torch.tensor(scale, dtype=torch.float32)).abs().mean() + beta * (
+                qh - qq[idx]
+            ).abs().mean()
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -5,6 +5,7 @@ all of them; figures are medians (p90/p99 and min–max spread kept); thread cou
 ``added latency(mode)`` = median end-to-end latency of the mode − median latency of the APR stage
 run alone (decode + preprocess + inference, all threads) on the same frames in the same run.
 """
+
 from __future__ import annotations
 
 import os
@@ -90,8 +91,10 @@ def _frames(o: BenchOptions, db):
     idx = {n: i for i, n in enumerate(db.names)}
     missing = [n for n in names if n not in idx]
     if missing:
-        raise KsaprError(f"without --image-root the queries are the database's stored images, but "
-                         f"{len(missing)} frame(s) are not in it (e.g. {missing[0]})")
+        raise KsaprError(
+            f"without --image-root the queries are the database's stored images, but "
+            f"{len(missing)} frame(s) are not in it (e.g. {missing[0]})"
+        )
     return [(n, None, (lambda i=idx[n]: cv2.cvtColor(db.image(i), cv2.COLOR_GRAY2BGR))) for n in names]
 
 
@@ -107,14 +110,17 @@ def run_bench(o: BenchOptions) -> dict:
     sels = {}
     for m in o.modes:
         ort_t, cv_t = (o.thread_splits or {}).get(m, (None, None))
-        sels[m] = KeyframeSelector(SelectorOptions(o.db, model=o.model, predictions=o.pred, mode=m, threads=o.threads,
-                                                   ort_threads=ort_t, cv_threads=cv_t))
+        sels[m] = KeyframeSelector(
+            SelectorOptions(
+                o.db, model=o.model, predictions=o.pred, mode=m, threads=o.threads, ort_threads=ort_t, cv_threads=cv_t
+            )
+        )
     apr = OnnxApr(o.model, o.threads) if o.model else None
     results = {m: [] for m in o.modes}
     apr_alone = []
     order = (["apr"] if apr else []) + list(o.modes)
     for k, (name, path, load) in enumerate(tqdm(frames, desc="ksapr-bench", unit="frame", disable=not o.progress)):
-        rot = order[k % len(order):] + order[: k % len(order)]  # rotate who goes first
+        rot = order[k % len(order) :] + order[: k % len(order)]  # rotate who goes first
         for m in rot:
             if m == "apr":
                 cv2.setNumThreads(o.threads)
@@ -152,8 +158,10 @@ def run_bench(o: BenchOptions) -> dict:
         out["apr_alone"] = stats(apr_alone, (90, 99), spread=True)
         # Paired per frame (every mode and APR alone ran on every measured frame, back to back in
         # rotating order), so the machine's slow and fast phases cancel in the differences.
-        out["added_latency"] = {m: float(np.median([r.timings["total"] - t for r, t in zip(rs, apr_alone, strict=True)]))
-                                for m, rs in results.items()}
+        out["added_latency"] = {
+            m: float(np.median([r.timings["total"] - t for r, t in zip(rs, apr_alone, strict=True)]))
+            for m, rs in results.items()
+        }
         if {"paper", "fast"} <= set(results) and out["added_latency"]["paper"] > 0:
             out["added_latency_ratio"] = out["added_latency"]["fast"] / out["added_latency"]["paper"]
     out["matcher"] = matcher_comparison(db, o.threads)
@@ -188,14 +196,29 @@ def matcher_comparison(db, threads, pairs: int = 20, repeat: int = 5) -> dict:
         a, b = db.features(i)[1], db.features(j)[1]
         sizes.append((len(a), len(b)))
         agree += bf.count(a, b, ratio) == gm.count(a, b, ratio, key=j)
-        r = interleaved_ms({"bf": lambda: bf.count(a, b, ratio), "gemm": lambda: gm.count(a, b, ratio, key=j),
-                            "gemm_cold": lambda: gm.count(a, b, ratio)}, repeat)
+        r = interleaved_ms(
+            {
+                "bf": lambda: bf.count(a, b, ratio),
+                "gemm": lambda: gm.count(a, b, ratio, key=j),
+                "gemm_cold": lambda: gm.count(a, b, ratio),
+            },
+            repeat,
+        )
         for k, v in r.items():
             ts[k].append(v)
     mb, mg, mc = (float(np.median(ts[k])) for k in ("bf", "gemm", "gemm_cold"))
-    return {"bf_ms": mb, "gemm_ms": mg, "gemm_cold_ms": mc, "gemm_over_bf": mg / mb, "gemm_cold_over_bf": mc / mb,
-            "pairs": pairs, "counts_equal": agree / pairs, "mean_keypoints": float(np.mean(sizes)), "threads": threads,
-            "gemm_backend": gm.backend}
+    return {
+        "bf_ms": mb,
+        "gemm_ms": mg,
+        "gemm_cold_ms": mc,
+        "gemm_over_bf": mg / mb,
+        "gemm_cold_over_bf": mc / mb,
+        "pairs": pairs,
+        "counts_equal": agree / pairs,
+        "mean_keypoints": float(np.mean(sizes)),
+        "threads": threads,
+        "gemm_backend": gm.backend,
+    }
 
 
 def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
@@ -217,7 +240,7 @@ def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
     d["model"]["variants_ms"] = med
     d["model"]["variants_over_fp32"] = {k: v / med["fp32"] for k, v in med.items()}
     try:
-        import torch  # noqa: F401
+        import torch
 
         from ksapr.export.onnx_export import ARCHS, ExportOptions, build_canonical
 
@@ -225,8 +248,9 @@ def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
         if arch in ARCHS:
             import torch
 
-            tm, _, _, _ = build_canonical(ExportOptions(arch, "random", "unused.onnx",
-                                                        dataset=sess.info.metadata.get("dataset", "7scenes")))
+            tm, _, _, _ = build_canonical(
+                ExportOptions(arch, "random", "unused.onnx", dataset=sess.info.metadata.get("dataset", "7scenes"))
+            )
             torch.set_num_threads(threads)
             xt = torch.from_numpy(x)
             with torch.no_grad():
@@ -245,9 +269,17 @@ def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
 def env_info(threads: int) -> dict:
     import onnxruntime
 
-    return {"ksapr": __version__, "onnxruntime": onnxruntime.__version__, "opencv": cv2.__version__,
-            "numpy": np.__version__, "cpu": cpu_model(), "cores": os.cpu_count(), "threads": threads,
-            "python": platform.python_version(), "fused_kernel": fused_kernel_status()}
+    return {
+        "ksapr": __version__,
+        "onnxruntime": onnxruntime.__version__,
+        "opencv": cv2.__version__,
+        "numpy": np.__version__,
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "threads": threads,
+        "python": platform.python_version(),
+        "fused_kernel": fused_kernel_status(),
+    }
 
 
 def sweeps(db, threads: int) -> dict:

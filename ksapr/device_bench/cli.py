@@ -1,4 +1,5 @@
 """``ksapr-bench``: profile the runtime stage by stage on this CPU."""
+
 from __future__ import annotations
 
 import sys
@@ -9,8 +10,10 @@ from ksapr.cli_util import cli_entry, dumps
 def parser():
     import argparse
 
-    p = argparse.ArgumentParser(prog="ksapr-bench", description="Per-stage CPU profile of the KS-APR runtime, "
-                                "side by side with the paper's iPhone and PC figures.")
+    p = argparse.ArgumentParser(
+        prog="ksapr-bench",
+        description="Per-stage CPU profile of the KS-APR runtime, side by side with the paper's iPhone and PC figures.",
+    )
     p.add_argument("--db", required=True)
     p.add_argument("--model", help="exported ONNX APR (timed on every frame)")
     p.add_argument("--pred", help="pose file; with --model it drives retrieval while the model is timed")
@@ -32,8 +35,11 @@ def main(argv=None) -> int:
 
     a = parser().parse_args(argv)
     modes = ("paper", "fast") if a.mode == "both" else (a.mode,)
-    r = run_bench(BenchOptions(a.db, a.model, a.pred, a.image_root, a.frames, a.warmup, a.threads, modes, a.sweep,
-                               progress=not a.json))
+    r = run_bench(
+        BenchOptions(
+            a.db, a.model, a.pred, a.image_root, a.frames, a.warmup, a.threads, modes, a.sweep, progress=not a.json
+        )
+    )
     files = write_reports(r, a.out) if a.out else []
     if a.json:
         print(dumps(r))

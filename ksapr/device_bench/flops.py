@@ -1,5 +1,6 @@
 """FLOPs of an ONNX graph (Conv, ConvTranspose, Gemm, MatMul — the ops that dominate APRs), counted
 from shapes inferred for batch size 1; a multiply-add counts as 2 FLOPs."""
+
 from __future__ import annotations
 
 import numpy as np

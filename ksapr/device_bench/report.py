@@ -1,4 +1,5 @@
 """Reports of a ``ksapr-bench`` run: terminal table, Markdown, JSON and (optional) PNG plots."""
+
 from __future__ import annotations
 
 import json
@@ -7,9 +8,17 @@ from pathlib import Path
 from ksapr.cli_util import dumps
 from ksapr.io import atomic_write_text
 
-ROWS = (("decode", "decode"), ("apr_preprocess", "APR preprocess"), ("apr", "APR"), ("retrieve", "retrieval"),
-        ("feature_preprocess", "feature preprocess"), ("query_features", "SIFT (query)"),
-        ("db_features", "db features"), ("match", "match + ratio test"), ("total", "end to end"))
+ROWS = (
+    ("decode", "decode"),
+    ("apr_preprocess", "APR preprocess"),
+    ("apr", "APR"),
+    ("retrieve", "retrieval"),
+    ("feature_preprocess", "feature preprocess"),
+    ("query_features", "SIFT (query)"),
+    ("db_features", "db features"),
+    ("match", "match + ratio test"),
+    ("total", "end to end"),
+)
 
 
 def _f(d, key="median"):
@@ -18,7 +27,9 @@ def _f(d, key="median"):
 
 def stage_table(r: dict) -> list[str]:
     modes = list(r["stages"])
-    head = "| stage | " + " | ".join(f"{m} median / p90 (ms)" for m in modes) + " | paper PC | paper iPhone 14 Pro Max |"
+    head = (
+        "| stage | " + " | ".join(f"{m} median / p90 (ms)" for m in modes) + " | paper PC | paper iPhone 14 Pro Max |"
+    )
     lines = [head, "|" + "---|" * (len(modes) + 3)]
     for key, label in ROWS:
         cells = [f"{_f(r['stages'][m].get(key))} / {_f(r['stages'][m].get(key), 'p90')}" for m in modes]
@@ -34,29 +45,43 @@ def summary_lines(r: dict) -> list[str]:
         out.append(f"APR alone (decode + preprocess + inference): {r['apr_alone']['median']:.2f} ms median")
         for m, v in r["added_latency"].items():
             e2e = r["end_to_end"][m]
-            out.append(f"{m}: end to end {e2e['median']:.2f} ms ({e2e['fps']:.1f} fps), added by KS {v:.2f} ms, "
-                       f"threads ORT {r['threads'][m]['ort']} / OpenCV {r['threads'][m]['cv']}")
+            out.append(
+                f"{m}: end to end {e2e['median']:.2f} ms ({e2e['fps']:.1f} fps), added by KS {v:.2f} ms, "
+                f"threads ORT {r['threads'][m]['ort']} / OpenCV {r['threads'][m]['cv']}"
+            )
         if "added_latency_ratio" in r:
             out.append(f"added_latency_ratio (fast ÷ paper): {r['added_latency_ratio']:.3f}")
     if r.get("decisions_agree") is not None:
         out.append(f"paper and fast agree on {100 * r['decisions_agree']:.1f}% of keyframe decisions")
     mt = r.get("matcher")
     if mt:
-        out.append(f"matcher on real descriptor pairs (~{mt['mean_keypoints']:.0f} keypoints): BFMatcher "
-                   f"{mt['bf_ms']:.2f} ms, GEMM [{mt.get('gemm_backend', '?')}] {mt['gemm_ms']:.2f} ms → ratio {mt['gemm_over_bf']:.3f} (preparing "
-                   f"the database side on every call: {mt['gemm_cold_ms']:.2f} ms, {mt['gemm_cold_over_bf']:.3f}); "
-                   f"same counts on {100 * mt['counts_equal']:.0f}% of pairs")
+        out.append(
+            f"matcher on real descriptor pairs (~{mt['mean_keypoints']:.0f} keypoints): BFMatcher "
+            f"{mt['bf_ms']:.2f} ms, GEMM [{mt.get('gemm_backend', '?')}] {mt['gemm_ms']:.2f} ms → ratio {mt['gemm_over_bf']:.3f} (preparing "
+            f"the database side on every call: {mt['gemm_cold_ms']:.2f} ms, {mt['gemm_cold_over_bf']:.3f}); "
+            f"same counts on {100 * mt['counts_equal']:.0f}% of pairs"
+        )
     if "apr_gflops" in r:
         m = r["model"]
-        out.append(f"APR: {r['apr_gflop_count']:.2f} GFLOP per frame → {r['apr_gflops']:.1f} GFLOP/s achieved vs "
-                   f"{r['gemm_peak_gflops']:.1f} GFLOP/s float32 GEMM peak ({100 * r['apr_share_of_peak']:.0f}%)")
-        out.append("model variants (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in m["variants_ms"].items())
-                   + (f"; torch eager {m['torch_eager_ms']:.2f} (ORT ÷ torch {m['ort_over_torch']:.2f})"
-                      if m.get("torch_eager_ms") else "; torch not installed"))
+        out.append(
+            f"APR: {r['apr_gflop_count']:.2f} GFLOP per frame → {r['apr_gflops']:.1f} GFLOP/s achieved vs "
+            f"{r['gemm_peak_gflops']:.1f} GFLOP/s float32 GEMM peak ({100 * r['apr_share_of_peak']:.0f}%)"
+        )
+        out.append(
+            "model variants (ms): "
+            + ", ".join(f"{k} {v:.2f}" for k, v in m["variants_ms"].items())
+            + (
+                f"; torch eager {m['torch_eager_ms']:.2f} (ORT ÷ torch {m['ort_over_torch']:.2f})"
+                if m.get("torch_eager_ms")
+                else "; torch not installed"
+            )
+        )
     e = r["env"]
-    out.append(f"env: {e['cpu']}, {e['cores']} cores, threads {e['threads']}, onnxruntime {e['onnxruntime']}, "
-               f"OpenCV {e['opencv']}, numpy {e['numpy']}, ksapr {e['ksapr']}, fused matcher kernel: "
-               f"{e.get('fused_kernel', '?')}")
+    out.append(
+        f"env: {e['cpu']}, {e['cores']} cores, threads {e['threads']}, onnxruntime {e['onnxruntime']}, "
+        f"OpenCV {e['opencv']}, numpy {e['numpy']}, ksapr {e['ksapr']}, fused matcher kernel: "
+        f"{e.get('fused_kernel', '?')}"
+    )
     return out
 
 

@@ -1,4 +1,5 @@
 """``ksapr-export``: ``model`` (checkpoint → ONNX), ``db`` (dataset → .ksdb), ``inspect`` (check a .ksdb)."""
+
 from __future__ import annotations
 
 import argparse
@@ -43,13 +44,20 @@ def _add_model(sub):
     p.add_argument("--dataset", default="7scenes", choices=["7scenes", "cambridge"])
     p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"))
     p.add_argument("--opset", type=int, default=15)
-    p.add_argument("--quat-convention", choices=["c2w", "w2c"],
-                   help="what the network predicts (default: w2c for PoseNet/MS-T on Cambridge, else c2w)")
+    p.add_argument(
+        "--quat-convention",
+        choices=["c2w", "w2c"],
+        help="what the network predicts (default: w2c for PoseNet/MS-T on Cambridge, else c2w)",
+    )
     p.add_argument("--frame-stats", help="DFNet: pose_avg_stats.txt, to output dataset poses")
     p.add_argument("--scene-index", type=int, help="MS-Transformer: fixed scene (default: argmax)")
     p.add_argument("--output", choices=["xyzq", "matrix3x4", "position+rotation"], help="custom models")
-    p.add_argument("--preprocess", default="resize", choices=["resize", "resize_short_center_crop"],
-                   help="custom models: resize rule recorded in the metadata")
+    p.add_argument(
+        "--preprocess",
+        default="resize",
+        choices=["resize", "resize_short_center_crop"],
+        help="custom models: resize rule recorded in the metadata",
+    )
     p.add_argument("--pose-frame", help="override the recorded pose frame")
     p.add_argument("--camera-axes", choices=["opencv", "opengl"], help="override the recorded camera axes")
     p.add_argument("--quantize", choices=["int8"])
@@ -66,19 +74,36 @@ def run_model(a) -> int:
     from ksapr.export.onnx_export import ExportOptions, export_model, image_files
 
     o = ExportOptions(
-        arch=a.arch, weights=a.weights, out=a.out, dataset=a.dataset,
-        input_size=tuple(a.input_size) if a.input_size else None, opset=a.opset,
-        quat_convention=a.quat_convention, frame_stats=a.frame_stats, scene_index=a.scene_index,
-        quantize=a.quantize, fp16=a.fp16, ort=a.ort, output=a.output, preprocess_rule=a.preprocess,
-        pose_frame=a.pose_frame, camera_axes=a.camera_axes, parity_images=image_files(a.parity_images)[:8],
-        calibration_images=image_files(a.calibration_images)[:32], threads=a.threads, seed=a.seed)
+        arch=a.arch,
+        weights=a.weights,
+        out=a.out,
+        dataset=a.dataset,
+        input_size=tuple(a.input_size) if a.input_size else None,
+        opset=a.opset,
+        quat_convention=a.quat_convention,
+        frame_stats=a.frame_stats,
+        scene_index=a.scene_index,
+        quantize=a.quantize,
+        fp16=a.fp16,
+        ort=a.ort,
+        output=a.output,
+        preprocess_rule=a.preprocess,
+        pose_frame=a.pose_frame,
+        camera_axes=a.camera_axes,
+        parity_images=image_files(a.parity_images)[:8],
+        calibration_images=image_files(a.calibration_images)[:32],
+        threads=a.threads,
+        seed=a.seed,
+    )
     rep = export_model(o, progress=(lambda s: None) if a.json else (lambda s: print(s, file=sys.stderr)))
     if a.json:
         print(dumps(rep.to_dict()))
         return 0
     print(rep.table())
     if not rep.lint["ok"]:
-        print("WARNING: the fp32 model fails the Unity Sentis lint: " + "; ".join(rep.lint["problems"]), file=sys.stderr)
+        print(
+            "WARNING: the fp32 model fails the Unity Sentis lint: " + "; ".join(rep.lint["problems"]), file=sys.stderr
+        )
     if rep.mobile_usability:
         print(f"mobile usability: {rep.mobile_usability}")
     return 0
@@ -101,16 +126,30 @@ def run_unity(a) -> int:
 
     if a.verify:
         r = verify_bundle(a.verify)
-        print(dumps(r) if a.json else f"{r['bundle']}: ok — {r['files']} files match the manifest, "
-              f"model runs (pose {['%.3g' % v for v in r['model_pose_on_image0']]} on stored image 0), "
-              f"Unity Sentis compatible: {r['unity_compatible']}")
+        print(
+            dumps(r)
+            if a.json
+            else f"{r['bundle']}: ok — {r['files']} files match the manifest, "
+            f"model runs (pose {[f'{v:.3g}' for v in r['model_pose_on_image0']]} on stored image 0), "
+            f"Unity Sentis compatible: {r['unity_compatible']}"
+        )
         return 0
     if not (a.model and a.db and a.out):
         raise BundleError("need --model, --db and --out (or --verify DIR)")
     rep = build_bundle(a.model, a.db, a.out, a.zip, a.allow_convention_mismatch)
     if a.json:
-        print(dumps({"out": str(rep.out), "scene": rep.scene, "files": rep.files, "unity_compatible": rep.unity_compatible,
-                     "problems": rep.problems, "zip": str(rep.zip_path) if rep.zip_path else None}))
+        print(
+            dumps(
+                {
+                    "out": str(rep.out),
+                    "scene": rep.scene,
+                    "files": rep.files,
+                    "unity_compatible": rep.unity_compatible,
+                    "problems": rep.problems,
+                    "zip": str(rep.zip_path) if rep.zip_path else None,
+                }
+            )
+        )
         return 0
     print(f"bundle for scene {rep.scene!r} → {rep.out}")
     for rel, f in rep.files.items():
@@ -138,31 +177,57 @@ def run_db(a) -> int:
         ds.camera_axes = a.camera_axes
     d = ds.defaults
     img = FeatureOptions(resize=a.image_size[0], crop=a.image_size[1])
-    feats = None if a.features == "none" else FeatureOptions(
-        resize=a.image_size[0], crop=a.image_size[1], detector=a.features, max_features=a.max_features)
+    feats = (
+        None
+        if a.features == "none"
+        else FeatureOptions(
+            resize=a.image_size[0], crop=a.image_size[1], detector=a.features, max_features=a.max_features
+        )
+    )
     quality = a.quality if a.quality is not None else (3 if a.encoding == "png" else 85)
     opts = PackOptions(
-        encoding=a.encoding, quality=quality, features=feats, image=img, keypoint_dtype=a.keypoints,
+        encoding=a.encoding,
+        quality=quality,
+        features=feats,
+        image=img,
+        keypoint_dtype=a.keypoints,
         d_th=a.dth if a.dth is not None else d.d_th,
         gamma=a.gamma if a.gamma is not None else (None if a.calibrate else d.gamma),
-        ratio=a.ratio if a.ratio is not None else d.ratio, calibrate=a.calibrate,
-        calibration_pairs=a.calibration_pairs, seed=a.seed, workers=max(1, a.workers),
+        ratio=a.ratio if a.ratio is not None else d.ratio,
+        calibrate=a.calibrate,
+        calibration_pairs=a.calibration_pairs,
+        seed=a.seed,
+        workers=max(1, a.workers),
         progress=not (a.quiet or a.json),
     )
     s = pack_dataset(ds, a.out, opts)
     if a.json:
-        print(dumps({"out": str(s.path), "n_images": s.n_images, "missing_images": s.n_missing,
-                     "file_bytes": s.file_bytes, "image_bytes": s.image_bytes, "feature_bytes": s.feature_bytes,
-                     "seconds": s.seconds, "gamma": s.gamma, "calibration": s.calibration}))
+        print(
+            dumps(
+                {
+                    "out": str(s.path),
+                    "n_images": s.n_images,
+                    "missing_images": s.n_missing,
+                    "file_bytes": s.file_bytes,
+                    "image_bytes": s.image_bytes,
+                    "feature_bytes": s.feature_bytes,
+                    "seconds": s.seconds,
+                    "gamma": s.gamma,
+                    "calibration": s.calibration,
+                }
+            )
+        )
     else:
         if s.calibration:
             c = s.calibration
             if c.get("suggested_gamma") is None:
                 print(f"calibration: {c['note']}")
             else:
-                print(f"calibration: {c['pairs']} pairs farther apart than d_th={opts.d_th}: good matches "
-                      f"p50 {c['p50']:.0f}, p90 {c['p90']:.0f}, p99 {c['p99']:.0f}, max {c['max']} "
-                      f"→ suggested γ = {c['suggested_gamma']}")
+                print(
+                    f"calibration: {c['pairs']} pairs farther apart than d_th={opts.d_th}: good matches "
+                    f"p50 {c['p50']:.0f}, p90 {c['p90']:.0f}, p99 {c['p99']:.0f}, max {c['max']} "
+                    f"→ suggested γ = {c['suggested_gamma']}"
+                )
         print(s.line())
     return 0
 
@@ -175,14 +240,25 @@ def inspect_info(path) -> dict:
         m = db.metadata
         sec = db.section_bytes()
         return {
-            "file": str(path), "n_images": db.n, "image_size": list(db.image_size), "encoding": db.encoding,
-            "features": m["feature_detector"] or None, "n_keypoints_total": db.n_keypoints(),
-            "image_bytes": sec["image_bytes"], "feature_bytes": sec["feature_bytes"], "file_bytes": db.file_bytes,
+            "file": str(path),
+            "n_images": db.n,
+            "image_size": list(db.image_size),
+            "encoding": db.encoding,
+            "features": m["feature_detector"] or None,
+            "n_keypoints_total": db.n_keypoints(),
+            "image_bytes": sec["image_bytes"],
+            "feature_bytes": sec["feature_bytes"],
+            "file_bytes": db.file_bytes,
             "params": {"d_th": db.params.d_th, "gamma": db.params.gamma, "ratio": db.params.ratio},
-            "pose_frame": m["pose_frame"], "camera_axes": m["camera_axes"], "scene": m["scene"],
-            "source_layout": m["source_layout"], "missing_images": m["extra"].get("missing_images"),
-            "calibration": m["calibration"], "tool_version": m["tool_version"],
-            "format_version": m["format_version"], "checksum_ok": True,
+            "pose_frame": m["pose_frame"],
+            "camera_axes": m["camera_axes"],
+            "scene": m["scene"],
+            "source_layout": m["source_layout"],
+            "missing_images": m["extra"].get("missing_images"),
+            "calibration": m["calibration"],
+            "tool_version": m["tool_version"],
+            "format_version": m["format_version"],
+            "checksum_ok": True,
         }
 
 
@@ -193,11 +269,15 @@ def run_inspect(a) -> int:
         return 0
     n = max(info["n_images"], 1)
     p = info["params"]
-    print(f"{info['file']}: {info['n_images']} images {info['image_size'][0]}x{info['image_size'][1]} "
-          f"{info['encoding']}, scene {info['scene']!r} ({info['source_layout']})")
+    print(
+        f"{info['file']}: {info['n_images']} images {info['image_size'][0]}x{info['image_size'][1]} "
+        f"{info['encoding']}, scene {info['scene']!r} ({info['source_layout']})"
+    )
     print(f"  features: {info['features'] or 'none'} ({info['n_keypoints_total']} keypoints)")
-    print(f"  bytes: images {info['image_bytes'] / n / 1024:.1f} KiB/image, features "
-          f"{info['feature_bytes'] / n / 1024:.1f} KiB/image, file {info['file_bytes'] / 1e6:.2f} MB")
+    print(
+        f"  bytes: images {info['image_bytes'] / n / 1024:.1f} KiB/image, features "
+        f"{info['feature_bytes'] / n / 1024:.1f} KiB/image, file {info['file_bytes'] / 1e6:.2f} MB"
+    )
     print(f"  params: d_th {p['d_th']:g}, γ {p['gamma']}, ratio {p['ratio']:g}")
     print(f"  poses: frame {info['pose_frame']!r}, camera axes {info['camera_axes']}")
     if info["missing_images"]:

@@ -1,4 +1,5 @@
 """Pack a dataset into a ``.ksdb``: downsample, encode, precompute SIFT, calibrate γ, write atomically."""
+
 from __future__ import annotations
 
 import json
@@ -12,8 +13,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ksapr.errors import DatasetError, KsaprError
 from ksapr.datasets import Dataset
+from ksapr.errors import DatasetError, KsaprError
 from ksapr.export.ksdb_writer import DatabaseContent, write_database
 from ksapr.runtime.database import decode_stored_image
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions, preprocess
@@ -69,9 +70,11 @@ class PackSummary:
 
     def line(self) -> str:
         n = max(self.n_images, 1)
-        s = (f"packed {self.n_images} images → {self.path}: {self.file_bytes / 1e6:.2f} MB total, "
-             f"images {self.image_bytes / n / 1024:.1f} KiB/image, features {self.feature_bytes / n / 1024:.1f} KiB/image, "
-             f"γ {self.gamma}, {self.seconds:.1f} s")
+        s = (
+            f"packed {self.n_images} images → {self.path}: {self.file_bytes / 1e6:.2f} MB total, "
+            f"images {self.image_bytes / n / 1024:.1f} KiB/image, features {self.feature_bytes / n / 1024:.1f} KiB/image, "
+            f"γ {self.gamma}, {self.seconds:.1f} s"
+        )
         if self.n_missing:
             s += f"; {self.n_missing} listed image(s) missing, skipped"
         return s
@@ -83,8 +86,11 @@ def encode_image(gray: np.ndarray, encoding: str, quality: int) -> bytes:
     if encoding == "png":
         ok, buf = cv2.imencode(".png", gray, [cv2.IMWRITE_PNG_COMPRESSION, quality])
     else:
-        ok, buf = cv2.imencode(".jpg", gray, [cv2.IMWRITE_JPEG_QUALITY, quality, cv2.IMWRITE_JPEG_OPTIMIZE, 1,
-                                              cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+        ok, buf = cv2.imencode(
+            ".jpg",
+            gray,
+            [cv2.IMWRITE_JPEG_QUALITY, quality, cv2.IMWRITE_JPEG_OPTIMIZE, 1, cv2.IMWRITE_JPEG_PROGRESSIVE, 1],
+        )
     if not ok:
         raise KsaprError(f"OpenCV failed to encode an image as {encoding}")
     return buf.tobytes()
@@ -111,8 +117,9 @@ def _process(job):
     return blob, kp, desc
 
 
-def calibrate_gamma(positions: np.ndarray, descriptors: list[np.ndarray], d_th: float, ratio: float,
-                    max_pairs: int = 200, seed: int = 0) -> dict:
+def calibrate_gamma(
+    positions: np.ndarray, descriptors: list[np.ndarray], d_th: float, ratio: float, max_pairs: int = 200, seed: int = 0
+) -> dict:
     """Paper §3.5: γ = the maximum good-match count between training pairs farther apart than d_th.
 
     Pairs are drawn at random (seeded) among those farther apart than ``d_th``; at most
@@ -130,8 +137,15 @@ def calibrate_gamma(positions: np.ndarray, descriptors: list[np.ndarray], d_th: 
     if len(counts) == 0:
         return {"pairs": 0, "suggested_gamma": None, "note": f"no image pairs farther apart than d_th={d_th}"}
     p = {f"p{k}": float(np.percentile(counts, k)) for k in (50, 90, 99)}
-    return {"pairs": int(len(counts)), "seed": seed, "d_th": d_th, "ratio": ratio, "max": int(counts.max()),
-            **p, "suggested_gamma": int(counts.max())}
+    return {
+        "pairs": len(counts),
+        "seed": seed,
+        "d_th": d_th,
+        "ratio": ratio,
+        "max": int(counts.max()),
+        **p,
+        "suggested_gamma": int(counts.max()),
+    }
 
 
 def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> PackSummary:
@@ -167,19 +181,42 @@ def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> Pack
             gamma = calib["suggested_gamma"]
     fo = opts.features
     content = DatabaseContent(
-        names=list(ds.names), positions=ds.poses.t, rotations=ds.poses.q, images=blobs,
-        image_size=(opts.image.crop, opts.image.crop), encoding=opts.encoding,
+        names=list(ds.names),
+        positions=ds.poses.t,
+        rotations=ds.poses.q,
+        images=blobs,
+        image_size=(opts.image.crop, opts.image.crop),
+        encoding=opts.encoding,
         jpeg_quality=opts.quality if opts.encoding == "jpeg" else -1,
-        resize=opts.image.resize, crop=opts.image.crop, d_th=opts.d_th, gamma=int(gamma), ratio=opts.ratio,
-        features=feats, feature_detector="" if fo is None else fo.detector,
+        resize=opts.image.resize,
+        crop=opts.image.crop,
+        d_th=opts.d_th,
+        gamma=int(gamma),
+        ratio=opts.ratio,
+        features=feats,
+        feature_detector="" if fo is None else fo.detector,
         feature_params_json="" if fo is None else fo.params_json(),
-        max_features=0 if fo is None else fo.max_features, keypoint_dtype=opts.keypoint_dtype,
-        scene=ds.scene, source_layout=ds.layout, pose_frame=ds.pose_frame, camera_axes=ds.camera_axes,
-        pose_note=ds.pose_note, calibration_json=json.dumps(calib) if calib else "",
+        max_features=0 if fo is None else fo.max_features,
+        keypoint_dtype=opts.keypoint_dtype,
+        scene=ds.scene,
+        source_layout=ds.layout,
+        pose_frame=ds.pose_frame,
+        camera_axes=ds.camera_axes,
+        pose_note=ds.pose_note,
+        calibration_json=json.dumps(calib) if calib else "",
         extra_json=json.dumps({"split": ds.split, "missing_images": len(ds.missing)}),
     )
     size = write_database(out, content)
     kp_item = 4 if opts.keypoint_dtype == "float32" else 2
     fbytes = 0 if feats is None else sum(len(k) * 2 * kp_item + d.size for k, d in feats)
-    return PackSummary(Path(out), len(blobs), len(ds.missing), size, sum(len(b) for b in blobs), fbytes,
-                       time.perf_counter() - t0, int(gamma), calib)
+    return PackSummary(
+        Path(out),
+        len(blobs),
+        len(ds.missing),
+        size,
+        sum(len(b) for b in blobs),
+        fbytes,
+        time.perf_counter() - t0,
+        int(gamma),
+        calib,
+    )

@@ -1,4 +1,5 @@
 """Write ``.ksdb`` files (FlatBuffers, schema ``ksapr/schema/ksdb.fbs``) atomically."""
+
 from __future__ import annotations
 
 import os
@@ -85,9 +86,22 @@ def build_database(c: DatabaseContent) -> bytes:
 
     # Header (nested buffer).
     hb = flatbuffers.Builder(1024)
-    strs = {k: hb.CreateString(getattr(c, k)) for k in (
-        "feature_detector", "feature_params_json", "keypoint_dtype", "scene", "source_layout",
-        "pose_frame", "camera_axes", "pose_note", "calibration_json", "extra_json", "created_utc")}
+    strs = {
+        k: hb.CreateString(getattr(c, k))
+        for k in (
+            "feature_detector",
+            "feature_params_json",
+            "keypoint_dtype",
+            "scene",
+            "source_layout",
+            "pose_frame",
+            "camera_axes",
+            "pose_note",
+            "calibration_json",
+            "extra_json",
+            "created_utc",
+        )
+    }
     tool = hb.CreateString(f"ksapr {__version__}")
     FHdr.Start(hb)
     FHdr.AddFormatVersion(hb, FORMAT_VERSION)
@@ -134,8 +148,10 @@ def build_database(c: DatabaseContent) -> bytes:
     }
     if have_f:
         vecs.update(
-            keypoint_data=b.CreateNumpyVector(kp_data), descriptor_data=b.CreateNumpyVector(de_data),
-            feature_offsets=b.CreateNumpyVector(f_off), feature_crc32=b.CreateNumpyVector(f_crc),
+            keypoint_data=b.CreateNumpyVector(kp_data),
+            descriptor_data=b.CreateNumpyVector(de_data),
+            feature_offsets=b.CreateNumpyVector(f_off),
+            feature_crc32=b.CreateNumpyVector(f_crc),
         )
     FDb.Start(b)
     FDb.AddFormatVersion(b, FORMAT_VERSION)

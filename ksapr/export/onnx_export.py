@@ -6,6 +6,7 @@ Canonical interface: input ``image`` float32 ``[N,3,H,W]`` RGB in [0, 1]; output
 default opset 15 (Sentis documents 7–15); then ``onnx.checker``, onnxruntime-vs-torch parity on
 images, the Sentis op lint, optional int8 / fp16 / ORT-format variants, and a summary table.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -27,9 +28,9 @@ from ksapr.datasets import IMAGE_EXTS, NATIVE_FRAMES
 from ksapr.errors import ModelExportError
 from ksapr.export.unity_lint import lint_model
 from ksapr.io import sha256_file
-from ksapr.timing import interleaved_ms
 from ksapr.pose import rotation_error_deg
 from ksapr.runtime.apr import META_PREFIX, PreprocessRule
+from ksapr.timing import interleaved_ms
 
 IMAGENET = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
 DATASETS = ("7scenes", "cambridge")
@@ -47,14 +48,18 @@ class ArchSpec:
     def build(self, dataset: str, scene_index: int | None):
         if self.name == "posenet-resnet34":
             from ksapr.export.models.posenet import PoseNetResNet34
+
             return PoseNetResNet34(), None
         if self.name == "dfnet":
             from ksapr.export.models.dfnet import DFNet
+
             return DFNet(), None
         if self.name == "ksapr-tiny":
             from ksapr.export.models.tiny import TinyAPR
+
             return TinyAPR(), None
         from ksapr.export.models.mstransformer import EMSTransPoseNet
+
         return EMSTransPoseNet(dataset, scene_index), (lambda y: y[0])
 
     def default_input_size(self, dataset: str) -> tuple[int, int]:
@@ -72,19 +77,28 @@ class ArchSpec:
     def check_input_size(self, size: tuple[int, int]):
         h, w = size
         if self.name == "ms-transformer" and size != (224, 224):
-            raise ModelExportError("ms-transformer takes 224x224 only (its EfficientNet SAME padding and "
-                                   f"position embeddings are fixed for 224), got {h}x{w}")
+            raise ModelExportError(
+                "ms-transformer takes 224x224 only (its EfficientNet SAME padding and "
+                f"position embeddings are fixed for 224), got {h}x{w}"
+            )
         if h < 32 or w < 32 or h > 2048 or w > 2048:
             raise ModelExportError(f"input size {h}x{w} is out of range (32..2048 per side)")
 
 
 ARCHS = {
-    "posenet-resnet34": ArchSpec("posenet-resnet34", "position+rotation", True,
-                                 "PoseNet, ResNet-34 backbone (youngguncho/PoseNet-Pytorch ResNet)"),
+    "posenet-resnet34": ArchSpec(
+        "posenet-resnet34",
+        "position+rotation",
+        True,
+        "PoseNet, ResNet-34 backbone (youngguncho/PoseNet-Pytorch ResNet)",
+    ),
     "dfnet": ArchSpec("dfnet", "matrix3x4", False, "DFNet / DFNet_dm (ActiveVisionLab/DFNet), VGG-16"),
-    "ms-transformer": ArchSpec("ms-transformer", "xyzq", True,
-                               "EMS-TransPoseNet (yolish/multi-scene-pose-transformer), EfficientNet-B0"),
-    "ksapr-tiny": ArchSpec("ksapr-tiny", "xyzq", False, "small CNN APR trained by ksapr-demo (ksapr.export.models.tiny)"),
+    "ms-transformer": ArchSpec(
+        "ms-transformer", "xyzq", True, "EMS-TransPoseNet (yolish/multi-scene-pose-transformer), EfficientNet-B0"
+    ),
+    "ksapr-tiny": ArchSpec(
+        "ksapr-tiny", "xyzq", False, "small CNN APR trained by ksapr-demo (ksapr.export.models.tiny)"
+    ),
 }
 
 
@@ -149,20 +163,29 @@ class ExportReport:
         return d
 
     def table(self) -> str:
-        lines = [f"{'variant':<9}{'file':<34}{'size MB':>9}{'opset':>6}{'ops':>6}{'Δt':>10}{'Δr °':>9}"
-                 f"{'latency ms':>12}{'Sentis':>8}"]
+        lines = [
+            f"{'variant':<9}{'file':<34}{'size MB':>9}{'opset':>6}{'ops':>6}{'Δt':>10}{'Δr °':>9}"
+            f"{'latency ms':>12}{'Sentis':>8}"
+        ]
         for r in self.rows:
             pt = "-" if r.parity_t is None else f"{r.parity_t:.1e}"
             pr = "-" if r.parity_r_deg is None else f"{r.parity_r_deg:.3f}"
             lat = "-" if r.latency_ms is None else f"{r.latency_ms:.1f}"
-            lines.append(f"{r.variant:<9}{Path(r.file).name[:33]:<34}{r.bytes / 1e6:>9.1f}{r.opset:>6}{r.n_ops:>6}"
-                         f"{pt:>10}{pr:>9}{lat:>12}{'-' if r.lint_ok is None else 'ok' if r.lint_ok else 'NO':>8}" + (f"  {r.note}" if r.note else ""))
+            lines.append(
+                f"{r.variant:<9}{Path(r.file).name[:33]:<34}{r.bytes / 1e6:>9.1f}{r.opset:>6}{r.n_ops:>6}"
+                f"{pt:>10}{pr:>9}{lat:>12}{'-' if r.lint_ok is None else 'ok' if r.lint_ok else 'NO':>8}"
+                + (f"  {r.note}" if r.note else "")
+            )
         if self.torch_latency_ms:
-            lines.append(f"torch eager: {self.torch_latency_ms:.1f} ms → ORT fp32 ÷ torch = "
-                         f"{self.rows[0].latency_ms / self.torch_latency_ms:.2f} (timed interleaved)")
+            lines.append(
+                f"torch eager: {self.torch_latency_ms:.1f} ms → ORT fp32 ÷ torch = "
+                f"{self.rows[0].latency_ms / self.torch_latency_ms:.2f} (timed interleaved)"
+            )
         for r in self.rows[1:]:
             if r.latency_ms and r.fp32_ms_same_run:
-                lines.append(f"{r.variant} ÷ fp32 latency = {r.latency_ms / r.fp32_ms_same_run:.2f} (timed interleaved)")
+                lines.append(
+                    f"{r.variant} ÷ fp32 latency = {r.latency_ms / r.fp32_ms_same_run:.2f} (timed interleaved)"
+                )
         return "\n".join(lines)
 
 
@@ -178,8 +201,10 @@ def load_checkpoint(path: str) -> dict:
     try:
         obj = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle errors of many kinds
-        raise ModelExportError(f"{p}: cannot load as a torch checkpoint ({type(e).__name__}: {str(e)[:200]}); "
-                               "save a plain state_dict with torch.save(model.state_dict(), path)") from None
+        raise ModelExportError(
+            f"{p}: cannot load as a torch checkpoint ({type(e).__name__}: {str(e)[:200]}); "
+            "save a plain state_dict with torch.save(model.state_dict(), path)"
+        ) from None
     for key in ("state_dict", "model_state_dict", "model"):
         if isinstance(obj, dict) and isinstance(obj.get(key), dict):
             obj = obj[key]
@@ -187,7 +212,7 @@ def load_checkpoint(path: str) -> dict:
     if not isinstance(obj, dict) or not all(hasattr(v, "shape") for v in obj.values()):
         raise ModelExportError(f"{p}: does not contain a state dict of tensors")
     if obj and all(k.startswith("module.") for k in obj):
-        obj = {k[len("module."):]: v for k, v in obj.items()}
+        obj = {k[len("module.") :]: v for k, v in obj.items()}
     return obj
 
 
@@ -195,8 +220,11 @@ def load_weights(net, state: dict, source: str) -> None:
     own = net.state_dict()
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
-    shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in own
-              if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    shapes = [
+        f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}"
+        for k in own
+        if k in state and tuple(state[k].shape) != tuple(own[k].shape)
+    ]
     if missing or unexpected or shapes:
         parts = []
         for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
@@ -281,18 +309,23 @@ def build_canonical(o: ExportOptions):
         raise ModelExportError(f"unknown dataset {o.dataset!r}; choose {' or '.join(DATASETS)}")
     custom = ":" in o.arch
     if not custom and o.arch not in ARCHS:
-        raise ModelExportError(f"unknown architecture {o.arch!r}; known: {', '.join(ARCHS)} "
-                               "(or a custom 'my.module:factory' with --output)")
+        raise ModelExportError(
+            f"unknown architecture {o.arch!r}; known: {', '.join(ARCHS)} "
+            "(or a custom 'my.module:factory' with --output)"
+        )
     torch.manual_seed(o.seed)
     if custom:
         if o.output is None or o.input_size is None:
-            raise ModelExportError("a custom model needs --output (xyzq|matrix3x4|position+rotation) and --input-size H W")
+            raise ModelExportError(
+                "a custom model needs --output (xyzq|matrix3x4|position+rotation) and --input-size H W"
+            )
         net, select, output, normalize = _custom_factory(o.arch)(), None, o.output, False
         size = tuple(o.input_size)
         if size[0] < 8 or size[1] < 8:
             raise ModelExportError(f"input size {size} is too small")
-        rule = PreprocessRule(o.preprocess_rule, size,
-                              short_side=round(max(size) * 256 / 224) if o.preprocess_rule != "resize" else 0)
+        rule = PreprocessRule(
+            o.preprocess_rule, size, short_side=round(max(size) * 256 / 224) if o.preprocess_rule != "resize" else 0
+        )
         arch_desc = f"custom {o.arch}"
     else:
         spec = ARCHS[o.arch]
@@ -317,8 +350,9 @@ def build_canonical(o: ExportOptions):
             raise ModelExportError(f"{o.frame_stats}: cannot read pose_avg_stats ({e})") from None
         if stats.shape not in ((3, 4), (4, 4)) or not np.all(np.isfinite(stats)):
             raise ModelExportError(f"{o.frame_stats}: expected a 3x4 or 4x4 matrix, got shape {stats.shape}")
-    qc = o.quat_convention or ("w2c" if (o.dataset == "cambridge" and o.arch in ("posenet-resnet34", "ms-transformer"))
-                               else "c2w")
+    qc = o.quat_convention or (
+        "w2c" if (o.dataset == "cambridge" and o.arch in ("posenet-resnet34", "ms-transformer")) else "c2w"
+    )
     if qc not in ("c2w", "w2c"):
         raise ModelExportError(f"--quat-convention must be c2w or w2c, got {qc!r}")
     mean, std = IMAGENET if normalize else (None, None)
@@ -328,12 +362,18 @@ def build_canonical(o: ExportOptions):
     else:
         frame, axes = NATIVE_FRAMES.get(o.dataset, ""), "opencv"
     meta = {
-        "architecture": o.arch, "description": arch_desc, "dataset": o.dataset,
-        "input_size": json.dumps(list(size)), "preprocess": rule.to_json(),
+        "architecture": o.arch,
+        "description": arch_desc,
+        "dataset": o.dataset,
+        "input_size": json.dumps(list(size)),
+        "preprocess": rule.to_json(),
         "mean": json.dumps(list(IMAGENET[0]) if normalize or o.arch == "dfnet" else None),
         "std": json.dumps(list(IMAGENET[1]) if normalize or o.arch == "dfnet" else None),
-        "normalization": "in-graph", "color_order": "RGB", "input_range": "[0, 1]",
-        "pose_frame": o.pose_frame or frame, "camera_axes": o.camera_axes or axes,
+        "normalization": "in-graph",
+        "color_order": "RGB",
+        "input_range": "[0, 1]",
+        "pose_frame": o.pose_frame or frame,
+        "camera_axes": o.camera_axes or axes,
         "quat_convention": "c2w" if qc == "c2w" else "c2w (network predicts w2c; conjugated in-graph)",
         "output": "pose [N,7]: x y z qw qx qy qz, unit quaternion, camera-to-world",
         "version": __version__,
@@ -359,11 +399,21 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")
             try:
-                torch.onnx.export(model, (torch.from_numpy(x[:1]),), fp32, input_names=["image"], output_names=["pose"],
-                                  dynamic_axes={"image": {0: "N"}, "pose": {0: "N"}}, opset_version=o.opset,
-                                  do_constant_folding=True, dynamo=False)
+                torch.onnx.export(
+                    model,
+                    (torch.from_numpy(x[:1]),),
+                    fp32,
+                    input_names=["image"],
+                    output_names=["pose"],
+                    dynamic_axes={"image": {0: "N"}, "pose": {0: "N"}},
+                    opset_version=o.opset,
+                    do_constant_folding=True,
+                    dynamo=False,
+                )
             except Exception as e:
-                raise ModelExportError(f"ONNX export failed: {type(e).__name__}: {str(e).splitlines()[0][:300]}") from None
+                raise ModelExportError(
+                    f"ONNX export failed: {type(e).__name__}: {str(e).splitlines()[0][:300]}"
+                ) from None
         m = onnx.load(fp32)
         for k, v in meta.items():
             e = m.metadata_props.add()
@@ -383,17 +433,33 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
         dt, dr = _deviation(got, ref)
         scale = max(1.0, float(np.abs(ref[:, :3]).max()))
         if not np.all(np.isfinite(got)) or dt > PARITY_POS_REL * scale or dr > PARITY_ROT_DEG:
-            raise ModelExportError(f"onnxruntime disagrees with torch: position {dt:.3g} (allowed "
-                                   f"{PARITY_POS_REL * scale:.3g}), rotation {dr:.3g}° (allowed {PARITY_ROT_DEG}°)")
+            raise ModelExportError(
+                f"onnxruntime disagrees with torch: position {dt:.3g} (allowed "
+                f"{PARITY_POS_REL * scale:.3g}), rotation {dr:.3g}° (allowed {PARITY_ROT_DEG}°)"
+            )
         one = x[:1]
         torch.set_num_threads(o.threads)
         with torch.no_grad():
             t_one = torch.from_numpy(one)
-            ms = interleaved_ms({"ort": lambda: sess.run(["pose"], {"image": one}), "torch": lambda: model(t_one)},
-                                o.latency_runs)
+            ms = interleaved_ms(
+                {"ort": lambda: sess.run(["pose"], {"image": one}), "torch": lambda: model(t_one)}, o.latency_runs
+            )
         lat, tlat = ms["ort"], ms["torch"]
-        rows = [VariantRow("fp32", str(out), os.path.getsize(fp32), lint.opset, _n_ops(m), dt, dr, lat, lat, lint.ok,
-                           "" if lint.ok else "; ".join(lint.problems))]
+        rows = [
+            VariantRow(
+                "fp32",
+                str(out),
+                os.path.getsize(fp32),
+                lint.opset,
+                _n_ops(m),
+                dt,
+                dr,
+                lat,
+                lat,
+                lint.ok,
+                "" if lint.ok else "; ".join(lint.problems),
+            )
+        ]
         files = {fp32: out}
         if o.quantize:
             if o.quantize != "int8":
@@ -408,13 +474,25 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
 
             h = os.path.join(tmp, out.stem + ".fp16.onnx")
             onnx.save(convert_float_to_float16(onnx.load(fp32), keep_io_types=True), h)
-            rows.append(_variant_row("fp16", h, out.with_name(out.stem + ".fp16.onnx"), x, got, o,
-                                     "CPU has few fp16 kernels; meant for GPU/NPU", sess))
+            rows.append(
+                _variant_row(
+                    "fp16",
+                    h,
+                    out.with_name(out.stem + ".fp16.onnx"),
+                    x,
+                    got,
+                    o,
+                    "CPU has few fp16 kernels; meant for GPU/NPU",
+                    sess,
+                )
+            )
             files[h] = out.with_name(out.stem + ".fp16.onnx")
         usability = None
         if o.ort:
             ort_path, usability = _to_ort_format(fp32, tmp)
-            r = _variant_row("ort", ort_path, out.with_suffix(".ort"), x, got, o, "ORT format (onnxruntime-mobile)", sess)
+            r = _variant_row(
+                "ort", ort_path, out.with_suffix(".ort"), x, got, o, "ORT format (onnxruntime-mobile)", sess
+            )
             r.opset, r.n_ops = lint.opset, rows[0].n_ops
             rows.append(r)
             files[ort_path] = out.with_suffix(".ort")
@@ -431,19 +509,38 @@ def _variant_row(name, path, final, x, ref, o, note, fp32_sess) -> VariantRow:
     got = sess.run(["pose"], {"image": x})[0]
     dt, dr = _deviation(got, ref)
     one = x[:1]
-    ms = interleaved_ms({"v": lambda: sess.run(["pose"], {"image": one}),
-                         "fp32": lambda: fp32_sess.run(["pose"], {"image": one})}, o.latency_runs)
+    ms = interleaved_ms(
+        {"v": lambda: sess.run(["pose"], {"image": one}), "fp32": lambda: fp32_sess.run(["pose"], {"image": one})},
+        o.latency_runs,
+    )
     lat = ms["v"]
     if path.endswith(".ort"):
         return VariantRow(name, str(final), os.path.getsize(path), 0, 0, dt, dr, lat, ms["fp32"], None, note)
     m = onnx.load(path)
     lint = lint_model(m)
-    return VariantRow(name, str(final), os.path.getsize(path), lint.opset, _n_ops(m), dt, dr, lat, ms["fp32"], lint.ok,
-                      note + ("" if lint.ok else ("; " if note else "") + "not for Sentis: " + "; ".join(lint.problems)))
+    return VariantRow(
+        name,
+        str(final),
+        os.path.getsize(path),
+        lint.opset,
+        _n_ops(m),
+        dt,
+        dr,
+        lat,
+        ms["fp32"],
+        lint.ok,
+        note + ("" if lint.ok else ("; " if note else "") + "not for Sentis: " + "; ".join(lint.problems)),
+    )
 
 
 def _quantize_int8(src: str, dst: str, rule: PreprocessRule, calib: list | None, tmp: str) -> str:
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_dynamic, quantize_static
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_dynamic,
+        quantize_static,
+    )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     pre = os.path.join(tmp, "pre.onnx")
@@ -452,6 +549,7 @@ def _quantize_int8(src: str, dst: str, rule: PreprocessRule, calib: list | None,
     except Exception:
         shutil.copy(src, pre)
     if calib:
+
         class Reader(CalibrationDataReader):
             def __init__(self):
                 self.it = iter([{"image": rule.apply(im)} for im in calib])
@@ -459,8 +557,15 @@ def _quantize_int8(src: str, dst: str, rule: PreprocessRule, calib: list | None,
             def get_next(self):
                 return next(self.it, None)
 
-        quantize_static(pre, dst, Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+        quantize_static(
+            pre,
+            dst,
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+        )
         return f"static QDQ, {len(calib)} calibration images"
     quantize_dynamic(pre, dst, weight_type=QuantType.QInt8)
     return "dynamic (no calibration images)"
@@ -469,14 +574,22 @@ def _quantize_int8(src: str, dst: str, rule: PreprocessRule, calib: list | None,
 def _to_ort_format(src: str, tmp: str) -> tuple[str, str]:
     d = os.path.join(tmp, "ort")
     os.makedirs(d, exist_ok=True)
-    r = subprocess.run([sys.executable, "-m", "onnxruntime.tools.convert_onnx_models_to_ort", src,
-                        "--output_dir", d], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "onnxruntime.tools.convert_onnx_models_to_ort", src, "--output_dir", d],
+        capture_output=True,
+        text=True,
+    )
     outs = [p for p in Path(d).glob("*.ort")]
     if r.returncode != 0 or not outs:
         raise ModelExportError(f"ORT-format conversion failed: {(r.stderr or r.stdout).strip().splitlines()[-1:]}")
-    u = subprocess.run([sys.executable, "-m", "onnxruntime.tools.check_onnx_model_mobile_usability", src],
-                       capture_output=True, text=True)
+    u = subprocess.run(
+        [sys.executable, "-m", "onnxruntime.tools.check_onnx_model_mobile_usability", src],
+        capture_output=True,
+        text=True,
+    )
     text = (u.stdout + u.stderr).strip().splitlines()
-    verdict = next((ln.split("INFO:")[-1].strip() for ln in reversed(text) if "recommend" in ln.lower()
-                    or "should" in ln.lower()), text[-1] if text else "no verdict")
+    verdict = next(
+        (ln.split("INFO:")[-1].strip() for ln in reversed(text) if "recommend" in ln.lower() or "should" in ln.lower()),
+        text[-1] if text else "no verdict",
+    )
     return str(outs[0]), verdict

@@ -1,5 +1,6 @@
 """Unity compatibility lint of an ONNX graph against Sentis / Inference Engine's operator list
 (kept as data in ``sentis_ops.json`` with its source)."""
+
 from __future__ import annotations
 
 import json

@@ -8,6 +8,7 @@ The canonical ONNX interface (written by ``ksapr-export model``):
 * ``metadata_props`` (keys in :data:`META_KEYS`) say how to resize / crop, and the pose frame and
   camera axes the model predicts in.  The runtime reads them; it never guesses.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,8 +23,20 @@ from ksapr.errors import KsaprError, ModelExportError
 from ksapr.posefile import PoseSet, read_poses
 
 META_PREFIX = "ksapr."
-META_KEYS = ("architecture", "input_size", "preprocess", "mean", "std", "color_order", "pose_frame",
-             "camera_axes", "quat_convention", "version", "checkpoint_sha256", "output")
+META_KEYS = (
+    "architecture",
+    "input_size",
+    "preprocess",
+    "mean",
+    "std",
+    "color_order",
+    "pose_frame",
+    "camera_axes",
+    "quat_convention",
+    "version",
+    "checkpoint_sha256",
+    "output",
+)
 PREPROCESS_RULES = ("resize_short_center_crop", "resize")
 
 
@@ -54,7 +67,7 @@ class PreprocessRule:
         return json.dumps(d)
 
     @classmethod
-    def from_json(cls, s: str) -> "PreprocessRule":
+    def from_json(cls, s: str) -> PreprocessRule:
         try:
             d = json.loads(s)
             return cls(d["rule"], tuple(int(v) for v in d["size"]), int(d.get("short_side", 0)))
@@ -83,8 +96,8 @@ class PreprocessRule:
             nw, nh = max(tw, round(w * s)), max(th, round(h * s))
             interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
             img = cv2.resize(bgr, (nw, nh), interpolation=interp)
-            y0, x0 = int(round((nh - th) / 2.0)), int(round((nw - tw) / 2.0))
-            img = img[y0:y0 + th, x0:x0 + tw]
+            y0, x0 = round((nh - th) / 2.0), round((nw - tw) / 2.0)
+            img = img[y0 : y0 + th, x0 : x0 + tw]
         rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         return np.ascontiguousarray(rgb.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)
 
@@ -111,11 +124,11 @@ def jpeg_size(path: str | os.PathLike) -> tuple[int, int] | None:
             i += 1
             continue
         if marker in _SOF:
-            return int.from_bytes(b[i + 7:i + 9], "big"), int.from_bytes(b[i + 5:i + 7], "big")
+            return int.from_bytes(b[i + 7 : i + 9], "big"), int.from_bytes(b[i + 5 : i + 7], "big")
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
             i += 2
             continue
-        i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
+        i += 2 + int.from_bytes(b[i + 2 : i + 4], "big")
     return None
 
 
@@ -148,19 +161,27 @@ class ModelInfo:
 
 def read_model_info(session, path) -> ModelInfo:
     meta = dict(session.get_modelmeta().custom_metadata_map)
-    m = {k[len(META_PREFIX):]: v for k, v in meta.items() if k.startswith(META_PREFIX)}
+    m = {k[len(META_PREFIX) :]: v for k, v in meta.items() if k.startswith(META_PREFIX)}
     if "preprocess" not in m:
         raise ModelExportError(
             f"{path}: no 'ksapr.preprocess' metadata; export the model with ksapr-export model "
-            "(the runtime does not guess resize/crop rules)")
+            "(the runtime does not guess resize/crop rules)"
+        )
     ins = session.get_inputs()
     outs = [o.name for o in session.get_outputs()]
     if len(ins) != 1:
         raise ModelExportError(f"{path}: expected one input, found {[i.name for i in ins]}")
     if "pose" not in outs:
         raise ModelExportError(f"{path}: no output named 'pose' (outputs: {outs})")
-    return ModelInfo(m.get("architecture", "unknown"), PreprocessRule.from_json(m["preprocess"]),
-                     m.get("pose_frame", ""), m.get("camera_axes", ""), ins[0].name, "pose", m)
+    return ModelInfo(
+        m.get("architecture", "unknown"),
+        PreprocessRule.from_json(m["preprocess"]),
+        m.get("pose_frame", ""),
+        m.get("camera_axes", ""),
+        ins[0].name,
+        "pose",
+        m,
+    )
 
 
 class OnnxApr:

@@ -1,4 +1,5 @@
 """Console scripts of the runtime: ``ksapr-eval`` and ``ksapr-run``."""
+
 from __future__ import annotations
 
 import argparse
@@ -23,12 +24,17 @@ def _eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", help="ground truth of the same frames, same format")
     p.add_argument("--train", help="database (training) poses for the retrieval filter")
     p.add_argument("--dth", type=float, help="retrieval distance threshold d_th (scene units)")
-    p.add_argument("--sign-invariant", action="store_true",
-                   help="quaternion distance min(|q-q'|,|q+q'|) (deviation from the paper)")
-    p.add_argument("--allow-missing", action="store_true",
-                   help="score the frames present in both files and report the missing counts")
-    p.add_argument("--example", action="store_true",
-                   help="run on the built-in synthetic example (no files needed)")
+    p.add_argument(
+        "--sign-invariant",
+        action="store_true",
+        help="quaternion distance min(|q-q'|,|q+q'|) (deviation from the paper)",
+    )
+    p.add_argument(
+        "--allow-missing",
+        action="store_true",
+        help="score the frames present in both files and report the missing counts",
+    )
+    p.add_argument("--example", action="store_true", help="run on the built-in synthetic example (no files needed)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
@@ -51,8 +57,7 @@ def eval_main(argv=None) -> int:
         dth = args.dth
     if dth is not None and not dth > 0:
         raise KsaprError(f"--dth must be positive, got {dth}")
-    ev = evaluate(pred, gt, train, dth, args.allow_missing,
-                  "sign_invariant" if args.sign_invariant else "euclidean")
+    ev = evaluate(pred, gt, train, dth, args.allow_missing, "sign_invariant" if args.sign_invariant else "euclidean")
     d = ev.to_dict()
     if args.json:
         print(dumps(d))
@@ -64,13 +69,17 @@ def eval_main(argv=None) -> int:
     if d["keyframe_ratio"] is not None:
         print(f"keyframe ratio (stage 1, d_th {dth:g}): {d['keyframe_ratio']:.3f}")
     if ev.missing_in_gt or ev.missing_in_pred:
-        print(f"not scored: {ev.missing_in_gt} predicted frame(s) without ground truth, "
-              f"{ev.missing_in_pred} ground-truth frame(s) without prediction", file=sys.stderr)
+        print(
+            f"not scored: {ev.missing_in_gt} predicted frame(s) without ground truth, "
+            f"{ev.missing_in_pred} ground-truth frame(s) without prediction",
+            file=sys.stderr,
+        )
     return 0
 
 
 # ---------------------------------------------------------------------------------------------
 # ksapr-run
+
 
 def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ksapr-run", description="Run the KS-APR keyframe selector over frames.")
@@ -125,8 +134,11 @@ def _frames(a) -> tuple[list[tuple[str, Path]], PoseSet | None]:
         elif a.list:
             names = _read_list(a.list)
         else:
-            names = sorted(p.relative_to(root).as_posix() for p in root.rglob("*")
-                           if p.suffix.lower() in IMAGE_EXTS and p.is_file())
+            names = sorted(
+                p.relative_to(root).as_posix()
+                for p in root.rglob("*")
+                if p.suffix.lower() in IMAGE_EXTS and p.is_file()
+            )
         frames = [(n, root / n) for n in names]
     if a.list:
         keep = set(_read_list(a.list))
@@ -146,9 +158,17 @@ def run_main(argv=None) -> int:
 
     a = _run_parser().parse_args(argv)
     frames, gt = _frames(a)
-    opts = SelectorOptions(database=a.db, model=a.model, predictions=a.pred, mode=a.mode, d_th=a.dth,
-                           gamma=a.gamma, ratio=a.ratio, threads=a.threads,
-                           allow_convention_mismatch=a.allow_convention_mismatch)
+    opts = SelectorOptions(
+        database=a.db,
+        model=a.model,
+        predictions=a.pred,
+        mode=a.mode,
+        d_th=a.dth,
+        gamma=a.gamma,
+        ratio=a.ratio,
+        threads=a.threads,
+        allow_convention_mismatch=a.allow_convention_mismatch,
+    )
     results = []
     interrupted = False
     with contextlib.ExitStack() as stack:
@@ -179,11 +199,18 @@ def run_main(argv=None) -> int:
 
 
 def _print_run_summary(s: dict) -> None:
-    print(f"{s['n_frames']} frames, mode {s['mode']} (d_th {s['d_th']:g}, γ {s['gamma']}, ratio {s['ratio']:g})"
-          + (" — interrupted" if s["interrupted"] else ""))
+    print(
+        f"{s['n_frames']} frames, mode {s['mode']} (d_th {s['d_th']:g}, γ {s['gamma']}, ratio {s['ratio']:g})"
+        + (" — interrupted" if s["interrupted"] else "")
+    )
     if s["all"] is not None:
         print(accuracy_table([("all frames", s["all"]), ("keyframes", s["kept"])]))
-    print(f"keyframe ratio: {s['keyframe_ratio']:.3f}   reasons: "
-          + ", ".join(f"{k} {v}" for k, v in s["reasons"].items() if v))
-    print("stage timings (ms): " + ", ".join(
-        f"{k} {v['median']:.1f}/{v['p90']:.1f}" for k, v in s["timings_ms"].items()) + "  (median/p90)")
+    print(
+        f"keyframe ratio: {s['keyframe_ratio']:.3f}   reasons: "
+        + ", ".join(f"{k} {v}" for k, v in s["reasons"].items() if v)
+    )
+    print(
+        "stage timings (ms): "
+        + ", ".join(f"{k} {v['median']:.1f}/{v['p90']:.1f}" for k, v in s["timings_ms"].items())
+        + "  (median/p90)"
+    )

@@ -1,4 +1,5 @@
 """``python -m ksapr.runtime.cli_eval`` — same as the ``ksapr-eval`` console script."""
+
 import sys
 
 from ksapr.runtime.cli import eval_main

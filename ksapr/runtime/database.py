@@ -8,8 +8,10 @@ Cost model: :func:`open_database` maps the file and checks the root table, the h
 the vector bounds — O(1) in the number of images.  Poses, names and the blob index are checked
 (CRC32, monotonic offsets) on first use; each image / feature block on its first read.
 """
+
 from __future__ import annotations
 
+import itertools
 import json
 import mmap
 import os
@@ -30,23 +32,51 @@ KEYPOINT_DTYPES = {"float32": np.float32, "float16": np.float16}
 # Field slots (declaration order in ksdb.fbs) → kind.  Scalars: struct format; vectors: element
 # numpy dtype; "str": string.  Keep in the order of the schema (tests cross-check with flatc code).
 HEADER_FIELDS = [
-    ("format_version", "I"), ("n_images", "I"), ("image_width", "I"), ("image_height", "I"),
-    ("encoding", "B"), ("jpeg_quality", "i"), ("resize", "I"), ("crop", "I"),
-    ("d_th", "f"), ("gamma", "I"), ("ratio", "f"),
-    ("feature_detector", "str"), ("feature_params_json", "str"), ("max_features", "I"),
-    ("keypoint_dtype", "str"), ("descriptor_dim", "I"),
-    ("scene", "str"), ("source_layout", "str"), ("pose_frame", "str"), ("camera_axes", "str"),
-    ("pose_note", "str"), ("tool_version", "str"), ("created_utc", "str"), ("calibration_json", "str"),
-    ("extra_json", "str"), ("poses_crc32", "I"), ("names_crc32", "I"), ("blob_index_crc32", "I"),
+    ("format_version", "I"),
+    ("n_images", "I"),
+    ("image_width", "I"),
+    ("image_height", "I"),
+    ("encoding", "B"),
+    ("jpeg_quality", "i"),
+    ("resize", "I"),
+    ("crop", "I"),
+    ("d_th", "f"),
+    ("gamma", "I"),
+    ("ratio", "f"),
+    ("feature_detector", "str"),
+    ("feature_params_json", "str"),
+    ("max_features", "I"),
+    ("keypoint_dtype", "str"),
+    ("descriptor_dim", "I"),
+    ("scene", "str"),
+    ("source_layout", "str"),
+    ("pose_frame", "str"),
+    ("camera_axes", "str"),
+    ("pose_note", "str"),
+    ("tool_version", "str"),
+    ("created_utc", "str"),
+    ("calibration_json", "str"),
+    ("extra_json", "str"),
+    ("poses_crc32", "I"),
+    ("names_crc32", "I"),
+    ("blob_index_crc32", "I"),
 ]
 HEADER_DEFAULTS = {"encoding": 1, "jpeg_quality": -1}
 DATABASE_FIELDS = [
-    ("format_version", "I"), ("header", np.uint8), ("header_crc32", "I"),
-    ("positions", np.float32), ("rotations", np.float32),
-    ("name_data", np.uint8), ("name_offsets", np.uint32),
-    ("image_data", np.uint8), ("image_offsets", np.uint64), ("image_crc32", np.uint32),
-    ("keypoint_data", np.uint8), ("descriptor_data", np.uint8),
-    ("feature_offsets", np.uint32), ("feature_crc32", np.uint32),
+    ("format_version", "I"),
+    ("header", np.uint8),
+    ("header_crc32", "I"),
+    ("positions", np.float32),
+    ("rotations", np.float32),
+    ("name_data", np.uint8),
+    ("name_offsets", np.uint32),
+    ("image_data", np.uint8),
+    ("image_offsets", np.uint64),
+    ("image_crc32", np.uint32),
+    ("keypoint_data", np.uint8),
+    ("descriptor_data", np.uint8),
+    ("feature_offsets", np.uint32),
+    ("feature_crc32", np.uint32),
 ]
 
 
@@ -75,7 +105,9 @@ class _Buf:
     def read(self, fmt: str, pos: int, what: str):
         n = struct.calcsize("<" + fmt)
         if pos < 0 or pos + n > self.size:
-            raise _fail(f"{what} at byte {pos} lies outside the file ({self.size} bytes); truncated or corrupt", self.path)
+            raise _fail(
+                f"{what} at byte {pos} lies outside the file ({self.size} bytes); truncated or corrupt", self.path
+            )
         return struct.unpack_from("<" + fmt, self.buf, pos)[0]
 
     def table(self, tpos: int, spec, what: str, base: int = 0) -> dict:
@@ -106,14 +138,16 @@ class _Buf:
             start = vpos + 4
             end = start + count * itemsize + (1 if kind == "str" else 0)
             if end > self.size:
-                raise _fail(f"{what}.{name}: {count} elements run past the end of the file; truncated or corrupt", self.path)
+                raise _fail(
+                    f"{what}.{name}: {count} elements run past the end of the file; truncated or corrupt", self.path
+                )
             if start % itemsize:
                 raise _fail(f"{what}.{name} is misaligned", self.path)
             if kind == "str":
                 if self.buf[start + count] != 0:
                     raise _fail(f"{what}.{name} string is not NUL-terminated", self.path)
                 try:
-                    out[name] = bytes(self.buf[start:start + count]).decode("utf-8")
+                    out[name] = bytes(self.buf[start : start + count]).decode("utf-8")
                 except UnicodeDecodeError:
                     raise _fail(f"{what}.{name} is not valid UTF-8", self.path) from None
             else:
@@ -150,16 +184,21 @@ class Database:
         self.file_bytes = size
         b = _Buf(self._buf, size, self.path)
         if bytes(self._buf[4:8]) != FILE_IDENTIFIER:
-            raise _fail(f"not a .ksdb file (identifier {bytes(self._buf[4:8])!r}, expected {FILE_IDENTIFIER!r})", self.path)
+            raise _fail(
+                f"not a .ksdb file (identifier {bytes(self._buf[4:8])!r}, expected {FILE_IDENTIFIER!r})", self.path
+            )
         root = b.read("I", 0, "root offset")
         f = b.table(root, DATABASE_FIELDS, "Database")
         if f["format_version"] != FORMAT_VERSION:
-            raise _fail(f"format version {f['format_version']} is not supported (this ksapr reads {FORMAT_VERSION}); "
-                        "re-pack it with this version of ksapr-export db", self.path)
+            raise _fail(
+                f"format version {f['format_version']} is not supported (this ksapr reads {FORMAT_VERSION}); "
+                "re-pack it with this version of ksapr-export db",
+                self.path,
+            )
         if f["header"] is None:
             raise _fail("header is missing", self.path)
         hs, hn = f["header"]
-        hbytes = self._buf[hs:hs + hn]
+        hbytes = self._buf[hs : hs + hn]
         if zlib.crc32(hbytes) != f["header_crc32"]:
             raise _fail("header checksum mismatch; the file is corrupt", self.path)
         hb = _Buf(hbytes, hn, self.path)
@@ -175,8 +214,7 @@ class Database:
         self._image_ok = np.zeros(n, dtype=bool)
         self._feature_ok = np.zeros(n, dtype=bool)
         self._names = None
-        want = {"positions": 3 * n, "rotations": 4 * n, "name_offsets": n + 1, "image_offsets": n + 1,
-                "image_crc32": n}
+        want = {"positions": 3 * n, "rotations": 4 * n, "name_offsets": n + 1, "image_offsets": n + 1, "image_crc32": n}
         if self.has_features:
             want.update(feature_offsets=n + 1, feature_crc32=n)
         for name, count in want.items():
@@ -234,8 +272,10 @@ class Database:
     def _blob_index(self):
         if "blob index" in self._checked:
             return
-        if self._crc(["image_offsets", "image_crc32", "feature_offsets", "feature_crc32"]) != \
-                self.header["blob_index_crc32"]:
+        if (
+            self._crc(["image_offsets", "image_crc32", "feature_offsets", "feature_crc32"])
+            != self.header["blob_index_crc32"]
+        ):
             raise _fail("blob index checksum mismatch; the file is corrupt", self.path)
         self._offsets("image_offsets", len(self._vec("image_data")))
         if self.has_features:
@@ -280,7 +320,7 @@ class Database:
             off = self._offsets("name_offsets", len(data)).astype(np.int64)
             raw = data.tobytes()
             try:
-                self._names = [raw[a:b].decode("utf-8") for a, b in zip(off[:-1], off[1:])]
+                self._names = [raw[a:b].decode("utf-8") for a, b in itertools.pairwise(off)]
             except UnicodeDecodeError:
                 raise _fail("an image name is not valid UTF-8", self.path) from None
         return self._names
@@ -302,9 +342,21 @@ class Database:
     @property
     def metadata(self) -> dict:
         h = self.header
-        keys = ("scene", "source_layout", "pose_frame", "camera_axes", "pose_note", "tool_version",
-                "created_utc", "feature_detector", "max_features", "keypoint_dtype", "resize", "crop",
-                "jpeg_quality")
+        keys = (
+            "scene",
+            "source_layout",
+            "pose_frame",
+            "camera_axes",
+            "pose_note",
+            "tool_version",
+            "created_utc",
+            "feature_detector",
+            "max_features",
+            "keypoint_dtype",
+            "resize",
+            "crop",
+            "jpeg_quality",
+        )
         m = {k: h[k] for k in keys}
         m["feature_params"] = json.loads(h["feature_params_json"]) if h["feature_params_json"] else {}
         m["calibration"] = json.loads(h["calibration_json"]) if h["calibration_json"] else None
@@ -319,7 +371,7 @@ class Database:
         o = self._vec("image_offsets")
         a, b = int(o[i]), int(o[i + 1])
         start = self._fields["image_data"][0]
-        blob = self._buf[start + a:start + b]
+        blob = self._buf[start + a : start + b]
         if not self._image_ok[i]:
             if zlib.crc32(blob) != int(self._vec("image_crc32")[i]):
                 raise _fail(f"image {i} checksum mismatch; the file is corrupt", self.path)
@@ -344,8 +396,8 @@ class Database:
         a, b = int(fo[i]), int(fo[i + 1])
         kd = self._kp_dtype
         dd = int(self.header["descriptor_dim"])
-        kp = self._vec("keypoint_data")[a * 2 * kd.itemsize:b * 2 * kd.itemsize]
-        de = self._vec("descriptor_data")[a * dd:b * dd]
+        kp = self._vec("keypoint_data")[a * 2 * kd.itemsize : b * 2 * kd.itemsize]
+        de = self._vec("descriptor_data")[a * dd : b * dd]
         if not self._feature_ok[i]:
             if zlib.crc32(de, zlib.crc32(kp)) != int(self._vec("feature_crc32")[i]):
                 raise _fail(f"features of image {i} checksum mismatch; the file is corrupt", self.path)
@@ -366,7 +418,7 @@ class Database:
 
     def verify(self) -> None:
         """Check every checksum and every blob (what ``ksapr-export inspect`` does)."""
-        self.positions, self.names
+        _ = self.positions, self.names
         self._blob_index()
         for i in range(self.n):
             self.image(i)

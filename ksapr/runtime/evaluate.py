@@ -1,4 +1,5 @@
 """Evaluate APR predictions as the KS-APR paper does, with and without the retrieval filter."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -3,6 +3,7 @@
 Used by ``ksapr-eval --example`` so a fresh install shows the retrieval filter at work without any
 dataset.  Seeded and deterministic.
 """
+
 from __future__ import annotations
 
 import numpy as np

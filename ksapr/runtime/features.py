@@ -4,6 +4,7 @@ Preprocessing (paper §4.6): resize to 384×384 (INTER_AREA, aspect not kept), c
 grayscale.  The same function prepares database images at export and query images at run time, so
 both sides of a match see identical pixels.
 """
+
 from __future__ import annotations
 
 import json
@@ -48,7 +49,7 @@ class FeatureOptions:
         return json.dumps(self.detector_params(), sort_keys=True)
 
     @classmethod
-    def from_params(cls, resize: int, crop: int, detector: str, params_json: str) -> "FeatureOptions":
+    def from_params(cls, resize: int, crop: int, detector: str, params_json: str) -> FeatureOptions:
         p = json.loads(params_json) if params_json else {}
         return cls(resize=resize, crop=crop, detector=detector or "sift", **p)
 
@@ -69,7 +70,7 @@ def preprocess(image: np.ndarray, opts: FeatureOptions = FeatureOptions()) -> np
     r, c = opts.resize, opts.crop
     small = cv2.resize(image, (r, r), interpolation=cv2.INTER_AREA)
     o = (r - c) // 2
-    return np.ascontiguousarray(small[o:o + c, o:o + c])
+    return np.ascontiguousarray(small[o : o + c, o : o + c])
 
 
 class FeatureExtractor:
@@ -79,8 +80,11 @@ class FeatureExtractor:
     def __init__(self, opts: FeatureOptions = FeatureOptions()):
         self.opts = opts
         self._sift = cv2.SIFT_create(
-            nfeatures=opts.max_features, nOctaveLayers=opts.n_octave_layers,
-            contrastThreshold=opts.contrast_threshold, edgeThreshold=opts.edge_threshold, sigma=opts.sigma,
+            nfeatures=opts.max_features,
+            nOctaveLayers=opts.n_octave_layers,
+            contrastThreshold=opts.contrast_threshold,
+            edgeThreshold=opts.edge_threshold,
+            sigma=opts.sigma,
         )
 
     def __call__(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

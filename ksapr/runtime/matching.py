@@ -20,6 +20,7 @@ The ratio test keeps query descriptor i when d₁ < ratio · d₂ (strict; d₁ 
 database distances, compared as BFMatcher's Python caller does: float32 distances promoted to
 double); with fewer than two database descriptors nothing passes.
 """
+
 from __future__ import annotations
 
 import threading
@@ -80,7 +81,7 @@ class BFMatcher:
         return int(self.mask(query, train, ratio).sum())
 
 
-def _score_graph(side: "_TrainSide | None" = None):
+def _score_graph(side: _TrainSide | None = None):
     """score = 2·a·b − ‖b‖² = ‖a‖² − ‖a − b‖², one fused integer GEMM (MLAS u8×s8) with the scale
     and bias applied per output tile.  B enters as int8 (b − 128) with zero point −128, so MLAS takes
     its fast u8×s8 kernels; the accumulator is the exact integer a·b, and every value (|score| < 2²⁴)
@@ -91,17 +92,33 @@ def _score_graph(side: "_TrainSide | None" = None):
 
     d, m = ("D", "M") if side is None else side.bt.shape
     inputs = [helper.make_tensor_value_info("a", TP.UINT8, ["N", d])]
-    consts = [helper.make_tensor("two", TP.FLOAT, [], [2.0]), helper.make_tensor("one", TP.FLOAT, [], [1.0]),
-              helper.make_tensor("azp", TP.UINT8, [], [0]), helper.make_tensor("bzp", TP.INT8, [], [-128])]
+    consts = [
+        helper.make_tensor("two", TP.FLOAT, [], [2.0]),
+        helper.make_tensor("one", TP.FLOAT, [], [1.0]),
+        helper.make_tensor("azp", TP.UINT8, [], [0]),
+        helper.make_tensor("bzp", TP.INT8, [], [-128]),
+    ]
     if side is None:
-        inputs += [helper.make_tensor_value_info("bt", TP.INT8, [d, m]),
-                   helper.make_tensor_value_info("neg_bb", TP.FLOAT, [m])]
+        inputs += [
+            helper.make_tensor_value_info("bt", TP.INT8, [d, m]),
+            helper.make_tensor_value_info("neg_bb", TP.FLOAT, [m]),
+        ]
     else:
         consts += [numpy_helper.from_array(side.bt, "bt"), numpy_helper.from_array(side.neg_bb, "neg_bb")]
     g = helper.make_graph(
-        [helper.make_node("MatMulIntegerToFloat", ["a", "bt", "two", "one", "azp", "bzp", "neg_bb"], ["score"],
-                          domain="com.microsoft")],
-        "ksapr_gemm_scores", inputs, [helper.make_tensor_value_info("score", TP.FLOAT, ["N", m])], consts)
+        [
+            helper.make_node(
+                "MatMulIntegerToFloat",
+                ["a", "bt", "two", "one", "azp", "bzp", "neg_bb"],
+                ["score"],
+                domain="com.microsoft",
+            )
+        ],
+        "ksapr_gemm_scores",
+        inputs,
+        [helper.make_tensor_value_info("score", TP.FLOAT, ["N", m])],
+        consts,
+    )
     return helper.make_model(g, opset_imports=[helper.make_opsetid("", 13), helper.make_opsetid("com.microsoft", 1)])
 
 
@@ -116,7 +133,7 @@ class _TrainSide:
     transposed with −‖b‖² as float32 and, once it recurs, its own session with B packed as a
     constant."""
 
-    __slots__ = ("shape", "bt", "neg_bb", "uses", "session", "packed")
+    __slots__ = ("bt", "neg_bb", "packed", "session", "shape", "uses")
 
     def __init__(self, b: np.ndarray, fused: bool = False):
         s8 = (b ^ np.uint8(0x80)).view(np.int8)
@@ -239,7 +256,7 @@ class GemmMatcher:
         step = max(64, BLOCK_BYTES // (4 * len(b)))
         if step >= len(a):
             return self._block(a, b, side)
-        parts = [self._block(a[lo:lo + step], b, side) for lo in range(0, len(a), step)]
+        parts = [self._block(a[lo : lo + step], b, side) for lo in range(0, len(a), step)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     @staticmethod
@@ -264,9 +281,8 @@ class GemmMatcher:
 
 def _check_uint8_range(*arrays):
     for a in arrays:
-        if a.dtype != np.uint8:
-            if a.size and (a.min() < 0 or a.max() > 255 or not np.array_equal(np.rint(a), a)):
-                raise KsaprError("the GEMM matcher needs integer descriptors in 0..255 (SIFT); use the BF matcher")
+        if a.dtype != np.uint8 and a.size and (a.min() < 0 or a.max() > 255 or not np.array_equal(np.rint(a), a)):
+            raise KsaprError("the GEMM matcher needs integer descriptors in 0..255 (SIFT); use the BF matcher")
 
 
 _DEFAULT_GEMM = None

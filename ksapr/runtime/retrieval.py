@@ -14,6 +14,7 @@ so a query costs 9 binary searches plus work proportional to its neighbourhood).
 Deviation option: ``quat_distance="sign_invariant"`` uses min(‖q̂−q‖, ‖q̂+q‖) so that q and −q (the
 same rotation) are equally close — not in the paper; use it for data that mixes quaternion signs.
 """
+
 from __future__ import annotations
 
 import math

@@ -11,6 +11,7 @@ Two modes, identical decisions:
            descriptors come precomputed from the ``.ksdb``; matching is the exact GEMM matcher;
            no waiting for the query features when retrieval finds nothing.
 """
+
 from __future__ import annotations
 
 import os
@@ -30,8 +31,17 @@ from ksapr.runtime.features import FeatureExtractor, FeatureOptions, preprocess
 from ksapr.runtime.matching import BFMatcher, GemmMatcher
 from ksapr.runtime.retrieval import PoseRetriever, RetrievalOptions
 
-STAGES = ("decode", "apr_preprocess", "apr", "retrieve", "feature_preprocess", "query_features",
-          "db_features", "match", "total")
+STAGES = (
+    "decode",
+    "apr_preprocess",
+    "apr",
+    "retrieve",
+    "feature_preprocess",
+    "query_features",
+    "db_features",
+    "match",
+    "total",
+)
 REASONS = ("keyframe", "no_candidate", "few_matches", "invalid_pose", "bad_image")
 MODES = ("paper", "fast")
 
@@ -107,9 +117,13 @@ class KeyframeSelector:
         self.ort_threads = o.ort_threads or ort_t
         self.cv_threads = o.cv_threads or cv_t
         cv2.setNumThreads(self.cv_threads)
-        self.retriever = PoseRetriever(self.db.positions, self.db.rotations, RetrievalOptions(self.d_th, o.quat_distance))
+        self.retriever = PoseRetriever(
+            self.db.positions, self.db.rotations, RetrievalOptions(self.d_th, o.quat_distance)
+        )
         h = self.db.header
-        self.features = FeatureOptions.from_params(h["resize"], h["crop"], h["feature_detector"], h["feature_params_json"])
+        self.features = FeatureOptions.from_params(
+            h["resize"], h["crop"], h["feature_detector"], h["feature_params_json"]
+        )
         self._query_sift = FeatureExtractor(self.features)
         self._db_sift = FeatureExtractor(self.features)
         self.replay = PoseFileApr(o.predictions) if o.predictions is not None else None
@@ -129,14 +143,17 @@ class KeyframeSelector:
     def _check_conventions(self):
         info, meta = self.apr.info, self.db.metadata
         bad = []
-        for key, model_v, db_v in (("pose frame", info.pose_frame, meta["pose_frame"]),
-                                   ("camera axes", info.camera_axes, meta["camera_axes"])):
+        for key, model_v, db_v in (
+            ("pose frame", info.pose_frame, meta["pose_frame"]),
+            ("camera axes", info.camera_axes, meta["camera_axes"]),
+        ):
             if model_v and db_v and model_v != db_v:
                 bad.append(f"{key}: model {model_v!r} vs database {db_v!r}")
         if bad and not self.options.allow_convention_mismatch:
             raise ConventionMismatchError(
                 "model and database disagree (" + "; ".join(bad) + "); re-export one of them in the other's "
-                "frame, or pass --allow-convention-mismatch if you know they agree")
+                "frame, or pass --allow-convention-mismatch if you know they agree"
+            )
 
     # -- per frame --------------------------------------------------------------------------------
     def _query_features(self, src, tm: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -183,13 +200,26 @@ class KeyframeSelector:
         img = self.apr.decode(path) if onnx else cv2.imread(str(path), cv2.IMREAD_COLOR)
         dt = 1e3 * (_now() - t0)
         if img is None:
-            return FrameResult(name, False, "bad_image", timings={"decode": dt, "total": dt},
-                               error=f"{path}: cannot read image (missing, empty or not an image)")
-        return self.process(img, name, _t0=t0, _decode_ms=dt, _pending=pending,
-                            _features_from=str(path) if onnx else None)
+            return FrameResult(
+                name,
+                False,
+                "bad_image",
+                timings={"decode": dt, "total": dt},
+                error=f"{path}: cannot read image (missing, empty or not an image)",
+            )
+        return self.process(
+            img, name, _t0=t0, _decode_ms=dt, _pending=pending, _features_from=str(path) if onnx else None
+        )
 
-    def process(self, image: np.ndarray, name: str, _t0: float | None = None, _decode_ms: float | None = None,
-                _pending=None, _features_from=None) -> FrameResult:
+    def process(
+        self,
+        image: np.ndarray,
+        name: str,
+        _t0: float | None = None,
+        _decode_ms: float | None = None,
+        _pending=None,
+        _features_from=None,
+    ) -> FrameResult:
         """One frame (uint8 BGR or gray image).  Never raises on bad frame data."""
         t0 = _t0 if _t0 is not None else _now()
         if cv2.getNumThreads() != self.cv_threads:
@@ -206,8 +236,13 @@ class KeyframeSelector:
         return r
 
     def _run(self, image: np.ndarray, name: str, tm: dict, pending=None, features_from=None) -> FrameResult:
-        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3) \
-                or image.shape[0] < 8 or image.shape[1] < 8:
+        if (
+            not isinstance(image, np.ndarray)
+            or image.dtype != np.uint8
+            or image.ndim not in (2, 3)
+            or image.shape[0] < 8
+            or image.shape[1] < 8
+        ):
             desc = getattr(image, "shape", type(image).__name__)
             return FrameResult(name, False, "bad_image", error=f"expected a uint8 image, got {desc}")
         if pending is not None:
@@ -230,10 +265,10 @@ class KeyframeSelector:
         res.db_index, res.db_name = j, self.db.names[j]
         if fut is not None:
             db_desc = self._db_descriptors(j, tm)
-            kp, q_desc = fut.result()  # the SIFT thread decoded the same file: same pixels
+            _kp, q_desc = fut.result()  # the SIFT thread decoded the same file: same pixels
             tm.update(ftm)
         else:
-            kp, q_desc = self._query_features(image if features_from is None else features_from, tm)
+            _kp, q_desc = self._query_features(image if features_from is None else features_from, tm)
             db_desc = self._db_descriptors(j, tm)
         t2 = _now()
         res.matches = self.matcher.count(q_desc, db_desc, self.ratio, key=j)  # key: reuse the DB side

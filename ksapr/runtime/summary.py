@@ -1,4 +1,5 @@
 """Summaries of a run: paper tables (all frames vs keyframes), reason counts, stage timings."""
+
 from __future__ import annotations
 
 from collections import Counter
@@ -15,7 +16,7 @@ def stats(values, percentiles=(90,), spread: bool = False) -> dict:
     v = np.asarray(values, dtype=np.float64)
     if len(v) == 0:
         return {}
-    d = {"median": float(np.median(v)), "n": int(len(v))}
+    d = {"median": float(np.median(v)), "n": len(v)}
     d.update({f"p{p}": float(np.percentile(v, p)) for p in percentiles})
     if spread:
         d.update(min=float(v.min()), max=float(v.max()))

@@ -13,6 +13,7 @@ Policy for frames before the first keyframe (``before_first``):
 ``"none"`` (default) — no world pose yet (``None``); a live app shows nothing or keeps searching.
 ``"backfill"`` — anchor them at the first keyframe (only possible offline, after the fact).
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -24,8 +25,9 @@ from ksapr.errors import KsaprError
 POLICIES = ("none", "backfill")
 
 
-def bridge(vio_T_device: Sequence[np.ndarray], keyframes: Mapping[int, np.ndarray],
-           before_first: str = "none") -> list[np.ndarray | None]:
+def bridge(
+    vio_T_device: Sequence[np.ndarray], keyframes: Mapping[int, np.ndarray], before_first: str = "none"
+) -> list[np.ndarray | None]:
     """World poses (4×4 camera-to-world) of every frame from VIO poses and keyframe poses.
 
     ``vio_T_device``: 4×4 device poses in the VIO frame, one per frame.  ``keyframes``: frame

@@ -1,4 +1,5 @@
 """The ``.ksdb`` FlatBuffers schema (``ksdb.fbs``) and its flatc-generated Python code (``fb``)."""
+
 from pathlib import Path
 
 SCHEMA_PATH = Path(__file__).with_name("ksdb.fbs")

@@ -1,7 +1,8 @@
 """Regenerate (or, with ``--check``, compare) the committed flatc Python code of ``ksdb.fbs``.
 
-    python -m ksapr.schema.regen [--check] [--flatc PATH]
+python -m ksapr.schema.regen [--check] [--flatc PATH]
 """
+
 from __future__ import annotations
 
 import argparse

@@ -6,6 +6,7 @@ Layout::
     DIR/Assets/KSAPR/Scripts/KsAprDatabase.cs, KsAprRetrieval.cs, PoseConversion.cs, KsAprLocalizer.cs
     DIR/README.md
 """
+
 from __future__ import annotations
 
 import json
@@ -21,7 +22,8 @@ import numpy as np
 
 from ksapr import __version__
 from ksapr.errors import BundleError, KsaprError
-from ksapr.io import atomic_dir, atomic_path, sha256_file as sha256
+from ksapr.io import atomic_dir, atomic_path
+from ksapr.io import sha256_file as sha256
 
 HERE = Path(__file__).parent
 TEMPLATES = HERE / "templates"
@@ -75,46 +77,93 @@ def build_manifest(apr, db, lint, scene: str, files: dict) -> dict:
     inp = apr.session.get_inputs()[0]
     pre = json.loads(info.preprocess.to_json())
     return {
-        "format_version": MANIFEST_VERSION, "ksapr_version": __version__, "scene": scene, "files": files,
+        "format_version": MANIFEST_VERSION,
+        "ksapr_version": __version__,
+        "scene": scene,
+        "files": files,
         "model": {
-            "file": "model.onnx", "architecture": info.architecture, "opset": lint.opset,
-            "input_name": inp.name, "input_shape": [d if isinstance(d, int) else str(d) for d in inp.shape],
-            "input_range": info.metadata.get("input_range", "[0, 1]"), "color_order": info.metadata.get("color_order", "RGB"),
-            "normalization": info.metadata.get("normalization", "in-graph"), "preprocess": pre,
-            "output_name": "pose", "output": info.metadata.get("output", "pose [N,7]"),
+            "file": "model.onnx",
+            "architecture": info.architecture,
+            "opset": lint.opset,
+            "input_name": inp.name,
+            "input_shape": [d if isinstance(d, int) else str(d) for d in inp.shape],
+            "input_range": info.metadata.get("input_range", "[0, 1]"),
+            "color_order": info.metadata.get("color_order", "RGB"),
+            "normalization": info.metadata.get("normalization", "in-graph"),
+            "preprocess": pre,
+            "output_name": "pose",
+            "output": info.metadata.get("output", "pose [N,7]"),
             "pose_convention": "camera-to-world; x y z qw qx qy qz; unit quaternion",
         },
         "database": {
-            "file": "database.ksdb", "n_images": db.n, "image_size": list(db.image_size), "encoding": db.encoding,
-            "resize": int(meta["resize"]), "crop": int(meta["crop"]),
-            "features": None if not db.has_features else {
-                "detector": meta["feature_detector"], "params": meta["feature_params"],
-                "max_features": meta["max_features"], "keypoint_dtype": meta["keypoint_dtype"]},
+            "file": "database.ksdb",
+            "n_images": db.n,
+            "image_size": list(db.image_size),
+            "encoding": db.encoding,
+            "resize": int(meta["resize"]),
+            "crop": int(meta["crop"]),
+            "features": None
+            if not db.has_features
+            else {
+                "detector": meta["feature_detector"],
+                "params": meta["feature_params"],
+                "max_features": meta["max_features"],
+                "keypoint_dtype": meta["keypoint_dtype"],
+            },
         },
         "params": {"d_th": db.params.d_th, "gamma": db.params.gamma, "ratio": db.params.ratio},
-        "pose_frame": meta["pose_frame"], "camera_axes": meta["camera_axes"],
-        "unity": {"compatible": lint.ok, "opset": lint.opset, "unsupported_ops": lint.unsupported + lint.quantized,
-                  "problems": lint.problems, "lint_source": lint.source},
+        "pose_frame": meta["pose_frame"],
+        "camera_axes": meta["camera_axes"],
+        "unity": {
+            "compatible": lint.ok,
+            "opset": lint.opset,
+            "unsupported_ops": lint.unsupported + lint.quantized,
+            "problems": lint.problems,
+            "lint_source": lint.source,
+        },
     }
 
 
-def build_bundle(model: str, db_path: str, out: str, zip_: bool = False, allow_convention_mismatch: bool = False,
-                 warn=lambda s: print(s, file=sys.stderr)) -> BundleReport:
+def build_bundle(
+    model: str,
+    db_path: str,
+    out: str,
+    zip_: bool = False,
+    allow_convention_mismatch: bool = False,
+    warn=lambda s: print(s, file=sys.stderr),
+) -> BundleReport:
     apr, db, lint = _model_and_db(model, db_path)
     info, meta = apr.info, db.metadata
-    for key, mv, dv in (("pose frame", info.pose_frame, meta["pose_frame"]), ("camera axes", info.camera_axes, meta["camera_axes"])):
+    for key, mv, dv in (
+        ("pose frame", info.pose_frame, meta["pose_frame"]),
+        ("camera axes", info.camera_axes, meta["camera_axes"]),
+    ):
         if mv and dv and mv != dv and not allow_convention_mismatch:
-            raise BundleError(f"model and database disagree on {key}: {mv!r} vs {dv!r} "
-                              "(--allow-convention-mismatch if you know they agree)")
+            raise BundleError(
+                f"model and database disagree on {key}: {mv!r} vs {dv!r} "
+                "(--allow-convention-mismatch if you know they agree)"
+            )
     if not lint.ok:
-        warn("WARNING: the model fails the Unity Sentis lint — " + "; ".join(lint.problems)
-             + " (recorded in manifest.json; use the onnxruntime-unity plugin or re-export)")
+        warn(
+            "WARNING: the model fails the Unity Sentis lint — "
+            + "; ".join(lint.problems)
+            + " (recorded in manifest.json; use the onnxruntime-unity plugin or re-export)"
+        )
     scene = _scene_name(meta["scene"] or Path(db_path).stem)
     h, w = info.preprocess.size
-    values = {"SCENE": scene, "KSAPR_VERSION": __version__, "D_TH": f"{db.params.d_th:g}", "GAMMA": db.params.gamma,
-              "RATIO": f"{db.params.ratio:g}", "INPUT_H": h, "INPUT_W": w, "PREPROCESS_RULE": info.preprocess.rule,
-              "SHORT_SIDE": info.preprocess.short_side or max(h, w), "FEAT_RESIZE": int(meta["resize"]),
-              "FEAT_CROP": int(meta["crop"])}
+    values = {
+        "SCENE": scene,
+        "KSAPR_VERSION": __version__,
+        "D_TH": f"{db.params.d_th:g}",
+        "GAMMA": db.params.gamma,
+        "RATIO": f"{db.params.ratio:g}",
+        "INPUT_H": h,
+        "INPUT_W": w,
+        "PREPROCESS_RULE": info.preprocess.rule,
+        "SHORT_SIDE": info.preprocess.short_side or max(h, w),
+        "FEAT_RESIZE": int(meta["resize"]),
+        "FEAT_CROP": int(meta["crop"]),
+    }
     out = Path(out)
     with atomic_dir(out) as tmp:
         assets = tmp / "Assets" / "StreamingAssets" / "KSAPR" / scene
@@ -126,8 +175,11 @@ def build_bundle(model: str, db_path: str, out: str, zip_: bool = False, allow_c
         for name in SCRIPTS:
             (scripts / name).write_text(render_script(name, values))
         (tmp / "README.md").write_text(bundle_readme(scene, values, lint))
-        files = {str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": sha256(p)}
-                 for p in sorted(tmp.rglob("*")) if p.is_file()}
+        files = {
+            str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": sha256(p)}
+            for p in sorted(tmp.rglob("*"))
+            if p.is_file()
+        }
         manifest = build_manifest(apr, db, lint, scene, files)
         (assets / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     db.close()
@@ -147,7 +199,9 @@ def verify_bundle(path: str) -> dict:
     root = Path(path)
     found = list(root.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
     if len(found) != 1:
-        raise BundleError(f"{root}: expected one Assets/StreamingAssets/KSAPR/<scene>/manifest.json, found {len(found)}")
+        raise BundleError(
+            f"{root}: expected one Assets/StreamingAssets/KSAPR/<scene>/manifest.json, found {len(found)}"
+        )
     mpath = found[0]
     try:
         man = json.loads(mpath.read_text())
@@ -186,8 +240,14 @@ def verify_bundle(path: str) -> dict:
     db.close()
     if bad:
         raise BundleError(f"{root}: " + "; ".join(bad))
-    return {"bundle": str(root), "scene": man["scene"], "files": len(man["files"]), "unity_compatible": man["unity"]["compatible"],
-            "model_pose_on_image0": pose[0].tolist(), "retrieved_for_it": int(j)}
+    return {
+        "bundle": str(root),
+        "scene": man["scene"],
+        "files": len(man["files"]),
+        "unity_compatible": man["unity"]["compatible"],
+        "model_pose_on_image0": pose[0].tolist(),
+        "retrieved_for_it": int(j),
+    }
 
 
 def bundle_readme(scene: str, v: dict, lint) -> str:
@@ -220,7 +280,7 @@ def bundle_readme(scene: str, v: dict, lint) -> str:
 - `PoseConversion.cs`: dataset camera-to-world pose → Unity (left-handed, Y up): world Y flipped,
   camera axes from the database's `camera_axes`.
 - `KsAprLocalizer.cs`: APR → retrieval → SIFT (query and stored image) → `knnMatch(k=2)` → ratio
-  {v['RATIO']} → keyframe iff ≥ γ = {v['GAMMA']} good matches (d_th {v['D_TH']}).
-  Model input {v['INPUT_H']}×{v['INPUT_W']} RGB in [0, 1] ({v['PREPROCESS_RULE']}); feature images
-  {v['FEAT_RESIZE']}² → centre crop {v['FEAT_CROP']}², gray.
+  {v["RATIO"]} → keyframe iff ≥ γ = {v["GAMMA"]} good matches (d_th {v["D_TH"]}).
+  Model input {v["INPUT_H"]}×{v["INPUT_W"]} RGB in [0, 1] ({v["PREPROCESS_RULE"]}); feature images
+  {v["FEAT_RESIZE"]}² → centre crop {v["FEAT_CROP"]}², gray.
 """

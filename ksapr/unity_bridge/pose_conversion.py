@@ -6,6 +6,7 @@ z forward): ``opencv`` (y down, z forward) → diag(1, −1, 1); ``opengl`` (y u
 diag(1, 1, −1).  Position: S · t.  Quaternion returned in Unity's order (x, y, z, w), w ≥ 0.
 ``templates/PoseConversion.cs`` implements the same function; a test checks both agree.
 """
+
 from __future__ import annotations
 
 import numpy as np

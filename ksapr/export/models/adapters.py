@@ -1,6 +1,7 @@
 """Wrap any APR into the canonical interface: RGB in [0, 1] ``[N,3,H,W]`` → ``pose [N,7]``
 (x, y, z, qw, qx, qy, qz; unit quaternion; camera-to-world).  Everything is in-graph and
 branch-free (no SVD, no data-dependent control flow), so it exports to plain ONNX ops."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,12 +37,15 @@ def matrix_to_quaternion(m: torch.Tensor) -> torch.Tensor:
     piv = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
     s = 2.0 * torch.sqrt(piv.clamp_min(1e-12))  # 4·|q_i| for each candidate pivot
     s0, s1, s2, s3 = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
-    cands = torch.stack([
-        torch.stack([s0 / 4, (m21 - m12) / s0, (m02 - m20) / s0, (m10 - m01) / s0], -1),
-        torch.stack([(m21 - m12) / s1, s1 / 4, (m01 + m10) / s1, (m02 + m20) / s1], -1),
-        torch.stack([(m02 - m20) / s2, (m01 + m10) / s2, s2 / 4, (m12 + m21) / s2], -1),
-        torch.stack([(m10 - m01) / s3, (m02 + m20) / s3, (m12 + m21) / s3, s3 / 4], -1),
-    ], -2)  # [..., 4 candidates, 4 components]
+    cands = torch.stack(
+        [
+            torch.stack([s0 / 4, (m21 - m12) / s0, (m02 - m20) / s0, (m10 - m01) / s0], -1),
+            torch.stack([(m21 - m12) / s1, s1 / 4, (m01 + m10) / s1, (m02 + m20) / s1], -1),
+            torch.stack([(m02 - m20) / s2, (m01 + m10) / s2, s2 / 4, (m12 + m21) / s2], -1),
+            torch.stack([(m10 - m01) / s3, (m02 + m20) / s3, (m12 + m21) / s3, s3 / 4], -1),
+        ],
+        -2,
+    )  # [..., 4 candidates, 4 components]
     idx = torch.argmax(piv, dim=-1, keepdim=True)[..., None].expand(*piv.shape[:-1], 1, 4)
     q = torch.gather(cands, -2, idx)[..., 0, :]
     q = torch.where(q[..., :1] < 0, -q, q)
@@ -51,8 +55,16 @@ def matrix_to_quaternion(m: torch.Tensor) -> torch.Tensor:
 class CanonicalPose(nn.Module):
     """``net`` + input normalisation + output adapter → canonical ``pose [N, 7]``."""
 
-    def __init__(self, net: nn.Module, output: str, mean=None, std=None, quat_w2c: bool = False,
-                 frame_stats: np.ndarray | None = None, select=None):
+    def __init__(
+        self,
+        net: nn.Module,
+        output: str,
+        mean=None,
+        std=None,
+        quat_w2c: bool = False,
+        frame_stats: np.ndarray | None = None,
+        select=None,
+    ):
         super().__init__()
         if output not in OUTPUT_KINDS:
             raise ValueError(f"output must be one of {OUTPUT_KINDS}")

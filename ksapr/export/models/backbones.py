@@ -1,4 +1,5 @@
 """torchvision-compatible backbones (same module names, so state-dict keys match)."""
+
 from __future__ import annotations
 
 from torch import nn
@@ -33,8 +34,14 @@ def resnet34_children() -> list[nn.Module]:
         blocks = [BasicBlock(cin, cout, stride)] + [BasicBlock(cout, cout) for _ in range(n - 1)]
         layers.append(nn.Sequential(*blocks))
         cin = cout
-    return [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(inplace=True),
-            nn.MaxPool2d(3, 2, 1), *layers, nn.AdaptiveAvgPool2d(1)]
+    return [
+        nn.Conv2d(3, 64, 7, 2, 3, bias=False),
+        nn.BatchNorm2d(64),
+        nn.ReLU(inplace=True),
+        nn.MaxPool2d(3, 2, 1),
+        *layers,
+        nn.AdaptiveAvgPool2d(1),
+    ]
 
 
 VGG16_CFG = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M")

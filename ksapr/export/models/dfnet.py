@@ -1,4 +1,5 @@
 """DFNet (ActiveVisionLab/DFNet ``DFNet``; DFNet_dm checkpoints use the same class)."""
+
 from __future__ import annotations
 
 import torch
@@ -17,8 +18,12 @@ class AdaptLayers(nn.Module):
     def __init__(self, channels=(64, 256, 512), output_dim: int = 128):
         super().__init__()
         for i, c in enumerate(channels):
-            self.add_module(f"adapt_layer_{i}", nn.Sequential(
-                nn.Conv2d(c, 64, 1), nn.ReLU(), nn.Conv2d(64, output_dim, 5, padding=2), nn.BatchNorm2d(output_dim)))
+            self.add_module(
+                f"adapt_layer_{i}",
+                nn.Sequential(
+                    nn.Conv2d(c, 64, 1), nn.ReLU(), nn.Conv2d(64, output_dim, 5, padding=2), nn.BatchNorm2d(output_dim)
+                ),
+            )
 
 
 class DFNet(nn.Module):

@@ -7,6 +7,7 @@ code reads ``nhead`` while its configs say ``nheads``, so PyTorch's default 8 is
 decoder query per scene; the scene with the highest score selects the latent fed to the shared
 heads.  Output ``pose [N, 7]`` (x, y, z, q) and ``scene_log_distr``.
 """
+
 from __future__ import annotations
 
 import math
@@ -16,8 +17,15 @@ import torch.nn.functional as F
 from torch import nn
 
 # EfficientNet-B0 stages: (repeats, kernel, stride, expand, in, out); SE ratio 0.25 everywhere.
-B0_STAGES = ((1, 3, 1, 1, 32, 16), (2, 3, 2, 6, 16, 24), (2, 5, 2, 6, 24, 40), (3, 3, 2, 6, 40, 80),
-             (3, 5, 1, 6, 80, 112), (4, 5, 2, 6, 112, 192), (1, 3, 1, 6, 192, 320))
+B0_STAGES = (
+    (1, 3, 1, 1, 32, 16),
+    (2, 3, 2, 6, 16, 24),
+    (2, 5, 2, 6, 24, 40),
+    (3, 3, 2, 6, 40, 80),
+    (3, 5, 1, 6, 80, 112),
+    (4, 5, 2, 6, 112, 192),
+    (1, 3, 1, 6, 192, 320),
+)
 BN_EPS, BN_MOM = 1e-3, 0.01
 IMAGE_SIZE = 224
 CONFIGS = {  # per-dataset settings of the official configs

@@ -1,4 +1,5 @@
 """PoseNet with a ResNet-34 backbone, youngguncho/PoseNet-Pytorch ``ResNet`` layout."""
+
 from __future__ import annotations
 
 import torch

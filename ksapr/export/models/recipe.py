@@ -1,5 +1,6 @@
 """The deterministic weights recipe of ``../shared/data/official-apr/*.ref.json`` (splitmix64 of
 (entry index, element index)), so re-implementations can be checked against the official outputs."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,5 +38,7 @@ def recipe_state_dict(entries) -> dict:
     """``entries``: [(key, shape, dtype), ...] in state-dict order → {key: torch tensor}."""
     import torch
 
-    return {key: torch.from_numpy(recipe_tensor(k, key, tuple(shape), dtype))
-            for k, (key, shape, dtype) in enumerate(entries, start=1)}
+    return {
+        key: torch.from_numpy(recipe_tensor(k, key, tuple(shape), dtype))
+        for k, (key, shape, dtype) in enumerate(entries, start=1)
+    }

@@ -3,6 +3,7 @@
 Input RGB in [0, 1] ``[N, 3, H, W]`` (any size ≥ 32); output ``[N, 7]`` = position in scene units
 (de-normalised in-graph with the training set's mean / scale, stored as buffers) and an
 unnormalised quaternion (qw, qx, qy, qz)."""
+
 from __future__ import annotations
 
 import torch
@@ -17,8 +18,15 @@ class TinyAPR(nn.Module):
     def __init__(self, width: int = 32):
         super().__init__()
         w = width
-        self.features = nn.Sequential(_block(3, w, 2), _block(w, w, 1), _block(w, 2 * w, 2), _block(2 * w, 2 * w, 1),
-                                      _block(2 * w, 4 * w, 2), _block(4 * w, 4 * w, 2), _block(4 * w, 8 * w, 2))
+        self.features = nn.Sequential(
+            _block(3, w, 2),
+            _block(w, w, 1),
+            _block(w, 2 * w, 2),
+            _block(2 * w, 2 * w, 1),
+            _block(2 * w, 4 * w, 2),
+            _block(4 * w, 4 * w, 2),
+            _block(4 * w, 8 * w, 2),
+        )
         self.pool = nn.AdaptiveAvgPool2d(1)
         self.fc = nn.Sequential(nn.Linear(8 * w, 256), nn.ReLU(inplace=True), nn.Dropout(0.1))
         self.fc_t = nn.Linear(256, 3)
