@@ -62,7 +62,7 @@ def official_parity(arch: str, name: str, tmp: Path) -> dict:
     torch.save(sd, ckpt)
     out = tmp / f"{name}.onnx"
     export_model(
-        ExportOptions(arch, str(ckpt), str(out), dataset=ds, quat_convention="c2w", latency_runs=2),
+        ExportOptions(arch, str(ckpt), str(out), layout=ds, quat_convention="c2w", latency_runs=2),
         progress=lambda s: None,
     )
     x = ref["input"] * STD + MEAN if arch != "dfnet" else ref["input"]

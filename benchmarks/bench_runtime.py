@@ -68,18 +68,18 @@ def main(argv=None):
                 )
             )
             runs[f"ort{split[0]}_cv{split[1]}"] = {
-                "added_latency_ratio": r["added_latency_ratio"],
-                "added_ms": r["added_latency"],
-                "end_to_end_ms": {m: v["median"] for m, v in r["end_to_end"].items()},
-                "apr_alone_ms": r["apr_alone"]["median"],
-                "decisions_agree": r["decisions_agree"],
-                "gemm_over_bf": r["matcher"]["gemm_over_bf"],
-                "bf_ms": r["matcher"]["bf_ms"],
-                "gemm_ms": r["matcher"]["gemm_ms"],
-                "gemm_cold_over_bf": r["matcher"]["gemm_cold_over_bf"],
-                "counts_equal": r["matcher"]["counts_equal"],
-                "stages_fast": {k: v["median"] for k, v in r["stages"]["fast"].items()},
-                "stages_paper": {k: v["median"] for k, v in r["stages"]["paper"].items()},
+                "added_latency_ratio": r.added_latency_ratio,
+                "added_ms": r.added_latency,
+                "end_to_end_ms": {m: v["median"] for m, v in r.end_to_end.items()},
+                "apr_alone_ms": r.apr_alone["median"],
+                "decisions_agree": r.decisions_agree,
+                "gemm_over_bf": r.matcher["gemm_over_bf"],
+                "bf_ms": r.matcher["bf_ms"],
+                "gemm_ms": r.matcher["gemm_ms"],
+                "gemm_cold_over_bf": r.matcher["gemm_cold_over_bf"],
+                "counts_equal": r.matcher["counts_equal"],
+                "stages_fast": {k: v["median"] for k, v in r.stages["fast"].items()},
+                "stages_paper": {k: v["median"] for k, v in r.stages["paper"].items()},
             }
     if a.json:
         print(json.dumps(runs, indent=1))

@@ -17,7 +17,7 @@ from ksapr.errors import (
     PoseFileError,
 )
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"  # the one place the version is written (pyproject reads it)
 
 __all__ = [
     "BundleError",

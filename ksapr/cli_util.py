@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import functools
 import json
 import math
@@ -30,6 +31,34 @@ def cli_entry(fn):
             return 0
 
     return wrapper
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows every option's default; keeps descriptions as written."""
+
+
+def make_parser(prog: str | None = None, description: str = "", **kw) -> argparse.ArgumentParser:
+    """An argument parser with the conventions of every ksapr command (defaults shown in --help)."""
+    return argparse.ArgumentParser(prog=prog, description=description, formatter_class=_HelpFormatter, **kw)
+
+
+def add_subparser(sub, name: str, help: str) -> argparse.ArgumentParser:
+    return sub.add_parser(name, help=help, description=help, formatter_class=_HelpFormatter)
+
+
+# The options every command spells the same way.
+def add_json(p: argparse.ArgumentParser, what: str = "the result") -> None:
+    p.add_argument("--json", action="store_true", help=f"print {what} as one JSON object (for machines)")
+
+
+def add_quiet(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_threads(p: argparse.ArgumentParser, default: int = 2) -> None:
+    p.add_argument(
+        "--threads", type=int, default=default, help="CPU thread budget for the whole command (split among its stages)"
+    )
 
 
 def _clean(o):

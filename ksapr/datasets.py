@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ksapr.errors import DatasetError, PoseError
+from ksapr.params import KS_DEFAULTS, KsParams
 from ksapr.pose import matrix_to_pose, quat_conjugate
 from ksapr.posefile import PoseSet, parse_pose_lines, read_poses
 
@@ -41,24 +42,6 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 NATIVE_FRAMES = {
     "7scenes": "7scenes-native (KinectFusion world)",
     "cambridge": "cambridge-native (VisualSFM reconstruction)",
-}
-
-
-@dataclass(frozen=True)
-class KsDefaults:
-    """Per-layout KS-APR defaults (``d_th`` in scene units)."""
-
-    d_th: float
-    gamma: int
-    ratio: float
-
-
-#: Named configurations, hloc-``confs`` style.
-KS_DEFAULTS = {
-    "7scenes": KsDefaults(0.2, 30, 0.7),
-    "cambridge": KsDefaults(1.5, 20, 0.7),
-    "nerf": KsDefaults(1.0, 30, 0.7),
-    "posefile": KsDefaults(0.2, 30, 0.7),
 }
 
 
@@ -80,7 +63,7 @@ class Dataset:
         return len(self.names)
 
     @property
-    def defaults(self) -> KsDefaults:
+    def defaults(self) -> KsParams:
         return KS_DEFAULTS[self.layout]
 
 

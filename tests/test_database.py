@@ -80,7 +80,7 @@ def test_roundtrip_png_and_raw_pixels_identical(seven, tmp_path):
     for enc in ("png", "raw"):
         out = tmp_path / f"{enc}.ksdb"
         pack_dataset(
-            ds, out, PackOptions(encoding=enc, quality=3 if enc == "png" else 85, features=None, progress=False)
+            ds, out, PackOptions(encoding=enc, quality=3 if enc == "png" else 85, store_features=False, progress=False)
         )
         with open_database(out) as db:
             assert db.names == ds.names and db.encoding == enc

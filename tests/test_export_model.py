@@ -68,7 +68,7 @@ def test_official_keys_and_reference_outputs(shared_data, name, tmp_path):
     torch.save({"epoch": 3, "state_dict": {"module." + k: v for k, v in sd.items()}}, ckpt)
     out = tmp_path / f"{name}.onnx"
     rep = export_model(
-        ExportOptions(arch, str(ckpt), str(out), dataset=ds, quat_convention="c2w", latency_runs=2),
+        ExportOptions(arch, str(ckpt), str(out), layout=ds, quat_convention="c2w", latency_runs=2),
         progress=lambda s: None,
     )
     assert rep.rows[0].lint_ok
@@ -95,7 +95,7 @@ def test_official_keys_and_reference_outputs(shared_data, name, tmp_path):
 def test_metadata_and_runtime_contract(tmp_path):
     out = tmp_path / "p.onnx"
     rep = export_model(
-        ExportOptions("posenet-resnet34", "random", str(out), dataset="cambridge", latency_runs=2),
+        ExportOptions("posenet-resnet34", "random", str(out), layout="cambridge", latency_runs=2),
         progress=lambda s: None,
     )
     m = onnx.load(str(out))
@@ -128,10 +128,18 @@ def test_frame_stats_bake_dataset_poses(tmp_path):
     f = tmp_path / "pose_avg_stats.txt"
     np.savetxt(f, stats)
     base = ExportOptions("dfnet", "random", str(tmp_path / "a.onnx"), input_size=(64, 64))
-    plain, _, _, _ = build_canonical(base)
+    plain, plain_meta, _, _ = build_canonical(base)
+    assert plain_meta["camera_axes"] == "opengl" and plain_meta["pose_frame"].startswith("dfnet label frame")
     baked, meta, _, _ = build_canonical(
-        ExportOptions("dfnet", "random", str(tmp_path / "b.onnx"), input_size=(64, 64), frame_stats=str(f))
+        ExportOptions(
+            "dfnet", "random", str(tmp_path / "b.onnx"), input_size=(64, 64), frame_stats=str(f), layout="7scenes"
+        )
     )
+    # Not told its dataset family, a model with baked stats records no frame at all.
+    _, unknown, _, _ = build_canonical(
+        ExportOptions("dfnet", "random", str(tmp_path / "c.onnx"), input_size=(64, 64), frame_stats=str(f))
+    )
+    assert unknown["pose_frame"] == "" and unknown["camera_axes"] == ""
     baked.net.load_state_dict(plain.net.state_dict())
     x = torch.rand(2, 3, 64, 64)
     with torch.no_grad():

@@ -74,7 +74,7 @@ def test_bundle_layout_manifest_schema_verify(packed, tmp_path):
     assert "{{" not in (out / "Assets/KSAPR/Scripts/KsAprLocalizer.cs").read_text()
     assert rep.zip_path.is_file()
     r = verify_bundle(str(out))
-    assert r["files"] == len(man["files"]) and r["retrieved_for_it"] == 2
+    assert r.files == len(man["files"]) and r.retrieved_for_it == 2
 
     (out / "Assets/KSAPR/Scripts/KsAprRetrieval.cs").write_text("// tampered\n")
     with pytest.raises(BundleError, match="KsAprRetrieval.cs: .*bytes|KsAprRetrieval.cs: sha256"):
@@ -244,4 +244,4 @@ def test_fox_posenet_bundle(shared_data, tmp_path):
         == 0
     )
     build_bundle(str(tmp_path / "pn.onnx"), str(tmp_path / "fox.ksdb"), str(tmp_path / "b"), warn=lambda s: None)
-    assert verify_bundle(str(tmp_path / "b"))["unity_compatible"] is True
+    assert verify_bundle(str(tmp_path / "b")).unity_compatible is True

@@ -3,7 +3,6 @@ paper table → short ksapr-bench → Fig. 6-style plot → Unity bundle, all un
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -12,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ksapr.cli_util import accuracy_table, cli_entry, dumps
+from ksapr.cli_util import accuracy_table, add_json, add_quiet, cli_entry, dumps, make_parser
 from ksapr.io import atomic_write_text
 
 SCENE = "ksapr-room"
@@ -132,7 +131,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
             "ksapr-tiny",
             str(ckpt),
             str(out / "apr.onnx"),
-            dataset="7scenes",
+            layout="7scenes",
             parity_images=[str(p) for p in te.paths[:4]],
             latency_runs=5,
         ),
@@ -177,20 +176,16 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     kept = [r for r in fast if r.keyframe]
     write_poses(out / "kept.txt", PoseSet([r.name for r in kept], [r.t for r in kept], [r.q for r in kept]))
     write_poses(out / "test_gt.txt", te.poses)
-    summ = {m: summarize(rs, te.poses) for m, rs in results.items()}
+    summ = {m: summarize(rs, te.poses).to_dict() for m, rs in results.items()}
     agree = float(np.mean([a.keyframe == b.keyframe for a, b in zip(results["paper"], results["fast"])]))
 
     # 6. A short ksapr-bench.
     t1 = time.perf_counter()
-    write_poses(
-        out / "bench_pred.txt",
-        PoseSet([r.name for r in fast if r.t], [r.t for r in fast if r.t], [r.q for r in fast if r.t]),
-    )
     bench = run_bench(
         BenchOptions(
             str(out / f"{SCENE}.ksdb"),
             str(out / "apr.onnx"),
-            str(out / "bench_pred.txt"),
+            PoseSet([r.name for r in fast if r.t], [r.t for r in fast if r.t], [r.q for r in fast if r.t]),
             str(data),
             frames=cfg.bench_frames,
             warmup=1,
@@ -220,7 +215,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     # The γ trade-off from the recorded match counts (no re-run): the calibrated maximum and lower
     # percentiles of the far-pair distribution.
     gamma_sweep = []
-    cal = pack.calibration or {}
+    cal = pack.calibration.to_dict() if pack.calibration else {}
     for label, g in (
         ("calibrated (max)", pack.gamma),
         ("p99", cal.get("p99")),
@@ -230,7 +225,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
         if g is None:
             continue
         keep = [r for r in fast if r.matches is not None and r.matches >= g]
-        acc = summarize(keep, te.poses)["all"] if keep else None
+        acc = summarize(keep, te.poses).all if keep else None
         gamma_sweep.append(
             {
                 "gamma": label,
@@ -256,12 +251,12 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
         "gamma_sweep": gamma_sweep,
         "d_th": cfg.d_th,
         "gamma": pack.gamma,
-        "calibration": pack.calibration,
+        "calibration": cal or None,
         "apr_training": info,
         "export": rep.to_dict()["rows"][0],
         "bench": {
-            "added_latency_ratio": bench.get("added_latency_ratio"),
-            "end_to_end_ms": {m: v["median"] for m, v in bench["end_to_end"].items()},
+            "added_latency_ratio": bench.added_latency_ratio,
+            "end_to_end_ms": {m: v["median"] for m, v in bench.end_to_end.items()},
         },
         "timings_s": times,
         "config": "quick" if quick else "default",
@@ -311,14 +306,19 @@ def format_summary(s: dict, out: Path) -> str:
     return "\n".join(lines)
 
 
+def parser():
+    p = make_parser("ksapr-demo", "The whole KS-APR kit end to end on a scene it renders.")
+    p.add_argument("--out", default="ksapr-demo-out", help="folder for everything the demo writes")
+    p.add_argument("--quick", action="store_true", help="smaller scene and training budget (≤ 90 s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scene, the training and the calibration")
+    add_json(p, "the summary")
+    add_quiet(p)
+    return p
+
+
 @cli_entry
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="ksapr-demo", description="The whole KS-APR kit end to end on a scene it renders.")
-    p.add_argument("--out", default="ksapr-demo-out")
-    p.add_argument("--quick", action="store_true", help="smaller scene and training budget (≤ 90 s)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
-    a = p.parse_args(argv)
+    a = parser().parse_args(argv)
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -328,7 +328,7 @@ def main(argv=None) -> int:
             "ksapr-demo trains an APR and needs torch: pip install -c constraints.txt -e '.[export]'"
         ) from None
     out = Path(a.out)
-    s = run_demo(out, a.quick, a.seed, progress=not a.json, log=(lambda m: None) if a.json else print)
+    s = run_demo(out, a.quick, a.seed, progress=not (a.json or a.quiet), log=(lambda m: None) if a.json else print)
     print(dumps(s) if a.json else format_summary(s, out))
     return 0
 

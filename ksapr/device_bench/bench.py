@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import platform
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -20,12 +20,13 @@ from tqdm import tqdm
 
 from ksapr import __version__
 from ksapr.errors import KsaprError
+from ksapr.posefile import PoseSet, read_poses
 from ksapr.runtime.apr import OnnxApr
 from ksapr.runtime.database import open_database
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions
 from ksapr.runtime.matching import BFMatcher, GemmMatcher, fused_kernel_status
 from ksapr.runtime.retrieval import PoseRetriever
-from ksapr.runtime.selector import STAGES, KeyframeSelector, SelectorOptions
+from ksapr.runtime.selector import STAGES, FrameResult, KeyframeSelector, SelectorOptions
 from ksapr.runtime.summary import stats, timing_stats
 from ksapr.timing import interleaved_ms
 
@@ -41,7 +42,7 @@ PAPER = {
 class BenchOptions:
     db: str
     model: str | None = None
-    pred: str | None = None
+    pred: str | PoseSet | None = None  # pose file or poses in memory
     image_root: str | None = None
     frames: int = 30
     warmup: int = 3
@@ -50,6 +51,41 @@ class BenchOptions:
     sweep: bool = False
     progress: bool = True
     thread_splits: dict | None = None  # mode → (ort, cv) override
+
+    def __post_init__(self):
+        if not 1 <= self.frames <= 100_000:
+            raise KsaprError(f"--frames must be in 1..100000, got {self.frames}")
+        if not 0 <= self.warmup <= 10_000:
+            raise KsaprError(f"--warmup must be in 0..10000, got {self.warmup}")
+        if not 1 <= self.threads <= 256:
+            raise KsaprError(f"--threads must be in 1..256, got {self.threads}")
+
+
+@dataclass
+class BenchReport:
+    """One ``ksapr-bench`` run.  ``to_dict()`` is the JSON report (``--json``, ``bench.json``)."""
+
+    n_frames: int
+    stages: dict  # mode → stage → stats
+    end_to_end: dict  # mode → {median, fps}
+    reasons: dict  # mode → reason → count
+    threads: dict  # mode → {ort, cv}
+    decisions_agree: float | None
+    matcher: dict
+    env: dict
+    paper: dict
+    apr_alone: dict | None = None
+    added_latency: dict | None = None  # mode → median ms added to the APR alone, paired per frame
+    added_latency_ratio: float | None = None  # fast ÷ paper
+    model: dict | None = None
+    apr_gflops: float | None = None
+    apr_gflop_count: float | None = None
+    gemm_peak_gflops: float | None = None
+    apr_share_of_peak: float | None = None
+    sweep: dict | None = None
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if v is not None or k == "decisions_agree"}
 
 
 def cpu_model() -> str:
@@ -79,10 +115,8 @@ def _time(fn) -> float:
 
 def _frames(o: BenchOptions, db):
     """[(name, path or None, loader)] where loader() → BGR image (or None)."""
-    if o.pred:
-        from ksapr.posefile import read_poses
-
-        names = read_poses(o.pred).names
+    if o.pred is not None:
+        names = (o.pred if isinstance(o.pred, PoseSet) else read_poses(o.pred)).names
     else:
         names = list(db.names)
     if o.image_root:
@@ -98,82 +132,109 @@ def _frames(o: BenchOptions, db):
     return [(n, None, (lambda i=idx[n]: cv2.cvtColor(db.image(i), cv2.COLOR_GRAY2BGR))) for n in names]
 
 
-def run_bench(o: BenchOptions) -> dict:
+def _process_decoded(sel: KeyframeSelector, load, name: str) -> FrameResult:
+    """A frame decoded here (a stored image); its decode time is counted in the frame's total."""
+    t0 = time.perf_counter()
+    img = load()
+    dt = 1e3 * (time.perf_counter() - t0)
+    r = sel.process(img, name)
+    r.timings["decode"] = dt
+    r.timings["total"] += dt
+    return r
+
+
+def run_bench(o: BenchOptions) -> BenchReport:
     if o.model is None and o.pred is None:
         raise KsaprError("give --model and/or --pred")
-    db = open_database(o.db)
+    db = open_database(o.db)  # opened once, shared by every selector
+    try:
+        return _run_bench(o, db)
+    finally:
+        db.close()
+
+
+def _run_bench(o: BenchOptions, db) -> BenchReport:
     frames = _frames(o, db)
     if not frames:
         raise KsaprError("no frames")
+    pred = read_poses(o.pred) if isinstance(o.pred, (str, os.PathLike)) else o.pred
     n_total = o.warmup + o.frames
     frames = [frames[i % len(frames)] for i in range(n_total)]
     sels = {}
     for m in o.modes:
         ort_t, cv_t = (o.thread_splits or {}).get(m, (None, None))
         sels[m] = KeyframeSelector(
-            SelectorOptions(
-                o.db, model=o.model, predictions=o.pred, mode=m, threads=o.threads, ort_threads=ort_t, cv_threads=cv_t
-            )
-        )
-    apr = OnnxApr(o.model, o.threads) if o.model else None
+            SelectorOptions(db, model=o.model, predictions=pred, mode=m, threads=o.threads, ort_threads=ort_t,
+                            cv_threads=cv_t)
+        )  # fmt: skip
+    # APR alone on all threads: the paper selector's session has exactly that configuration.
+    if o.model is None:
+        apr = None
+    elif "paper" in sels and sels["paper"].ort_threads == o.threads:
+        apr = sels["paper"].apr
+    else:
+        apr = OnnxApr(o.model, o.threads)
     results = {m: [] for m in o.modes}
     apr_alone = []
     order = (["apr"] if apr else []) + list(o.modes)
-    for k, (name, path, load) in enumerate(tqdm(frames, desc="ksapr-bench", unit="frame", disable=not o.progress)):
-        rot = order[k % len(order) :] + order[: k % len(order)]  # rotate who goes first
-        for m in rot:
-            if m == "apr":
-                cv2.setNumThreads(o.threads)
-                t0 = time.perf_counter()
-                img = apr.decode(path) if path is not None else load()
-                apr.infer(apr.preprocess(img))
-                dt = 1e3 * (time.perf_counter() - t0)
+    try:
+        for k, (name, path, load) in enumerate(tqdm(frames, desc="ksapr-bench", unit="frame", disable=not o.progress)):
+            rot = order[k % len(order) :] + order[: k % len(order)]  # rotate who goes first
+            for m in rot:
+                if m == "apr":
+                    cv2.setNumThreads(o.threads)
+                    t0 = time.perf_counter()
+                    img = apr.decode(path) if path is not None else load()
+                    apr.infer(apr.preprocess(img))
+                    dt = 1e3 * (time.perf_counter() - t0)
+                    if k >= o.warmup:
+                        apr_alone.append(dt)
+                    continue
+                r = sels[m].process_file(path, name) if path is not None else _process_decoded(sels[m], load, name)
                 if k >= o.warmup:
-                    apr_alone.append(dt)
-                continue
-            if path is not None:
-                r = sels[m].process_file(path, name)
-            else:
-                t0 = time.perf_counter()
-                img = load()
-                r = sels[m].process(img, name, _t0=t0, _decode_ms=1e3 * (time.perf_counter() - t0))
-            if k >= o.warmup and r is not None:
-                results[m].append(r)
-    for s in sels.values():
-        s.close()
-    out = {"stages": {}, "end_to_end": {}, "reasons": {}, "threads": {}}
+                    results[m].append(r)
+    finally:
+        for s in sels.values():
+            s.close()
+    stages, e2e, reasons, threads = {}, {}, {}, {}
     for m, rs in results.items():
-        out["stages"][m] = timing_stats(rs, STAGES, (90, 99), spread=True)
-        tot = out["stages"][m]["total"]["median"]
-        out["end_to_end"][m] = {"median": tot, "fps": 1e3 / tot if tot else None}
-        out["reasons"][m] = {r: sum(x.reason == r for x in rs) for r in sorted({x.reason for x in rs})}
-        s = sels[m]
-        out["threads"][m] = {"ort": s.ort_threads, "cv": s.cv_threads}
+        stages[m] = timing_stats(rs, STAGES, (90, 99), spread=True)
+        tot = stages[m]["total"]["median"]
+        e2e[m] = {"median": tot, "fps": 1e3 / tot if tot else None}
+        reasons[m] = {str(r): sum(x.reason == r for x in rs) for r in sorted({x.reason for x in rs})}
+        threads[m] = {"ort": sels[m].ort_threads, "cv": sels[m].cv_threads}
     same = None
-    if {"paper", "fast"} <= set(results):
-        a, b = results["paper"], results["fast"]
-        same = float(np.mean([x.keyframe == y.keyframe for x, y in zip(a, b)])) if a else None
-    out["decisions_agree"] = same
+    if {"paper", "fast"} <= set(results) and results["paper"]:
+        same = float(np.mean([x.keyframe == y.keyframe for x, y in zip(results["paper"], results["fast"])]))
+    rep = BenchReport(
+        n_frames=o.frames,
+        stages=stages,
+        end_to_end=e2e,
+        reasons=reasons,
+        threads=threads,
+        decisions_agree=same,
+        matcher=matcher_comparison(db, o.threads),
+        env=env_info(o.threads),
+        paper=PAPER,
+    )
     if apr_alone:
-        out["apr_alone"] = stats(apr_alone, (90, 99), spread=True)
+        rep.apr_alone = stats(apr_alone, (90, 99), spread=True)
         # Paired per frame (every mode and APR alone ran on every measured frame, back to back in
         # rotating order), so the machine's slow and fast phases cancel in the differences.
-        out["added_latency"] = {
+        rep.added_latency = {
             m: float(np.median([r.timings["total"] - t for r, t in zip(rs, apr_alone, strict=True)]))
             for m, rs in results.items()
         }
-        if {"paper", "fast"} <= set(results) and out["added_latency"]["paper"] > 0:
-            out["added_latency_ratio"] = out["added_latency"]["fast"] / out["added_latency"]["paper"]
-    out["matcher"] = matcher_comparison(db, o.threads)
+        if {"paper", "fast"} <= set(results) and rep.added_latency["paper"] > 0:
+            rep.added_latency_ratio = rep.added_latency["fast"] / rep.added_latency["paper"]
     if o.model:
-        out.update(model_section(o.model, o.threads, float(np.median(apr_alone)) if apr_alone else None))
-    out["env"] = env_info(o.threads)
-    out["paper"] = PAPER
-    out["n_frames"] = o.frames
+        sec = model_section(o.model, o.threads, apr)  # the all-threads session already loaded
+        rep.model = sec.pop("model")
+        for k, v in sec.items():
+            setattr(rep, k, v)
     if o.sweep:
-        out["sweep"] = sweeps(db, o.threads)
-    db.close()
-    return out
+        rep.sweep = sweeps(db, o.threads)
+    return rep
 
 
 def matcher_comparison(db, threads, pairs: int = 20, repeat: int = 5) -> dict:
@@ -221,44 +282,25 @@ def matcher_comparison(db, threads, pairs: int = 20, repeat: int = 5) -> dict:
     }
 
 
-def model_section(model: str, threads: int, apr_ms: float | None) -> dict:
+def model_section(model: str, threads: int, fp32: OnnxApr | None = None) -> dict:
+    """The APR's variants timed interleaved, its FLOP count and the share of this CPU's float32 GEMM
+    peak it reaches.  (Eager torch is timed by ``benchmarks/bench_export.py``, not here: the bench
+    profiles the runtime, which never imports torch.)"""
     from ksapr.device_bench.flops import count_flops
 
-    d: dict = {"model": {"file": str(model)}}
     flops = count_flops(model)
-    sess = OnnxApr(model, threads)
-    h, w = sess.info.preprocess.size
-    x = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
-    variants = {"fp32": model}
     base = Path(model)
+    variants = {"fp32": model}
     for v in ("int8", "fp16"):
         p = base.with_name(base.stem + f".{v}.onnx")
         if p.is_file():
             variants[v] = str(p)
-    sessions = {k: OnnxApr(p, threads) for k, p in variants.items()}
+    sessions = {k: (fp32 if k == "fp32" and fp32 is not None else OnnxApr(p, threads)) for k, p in variants.items()}
+    h, w = sessions["fp32"].info.preprocess.size
+    x = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
     med = interleaved_ms({k: (lambda s=s: s.infer(x)) for k, s in sessions.items()}, 15)
-    d["model"]["variants_ms"] = med
-    d["model"]["variants_over_fp32"] = {k: v / med["fp32"] for k, v in med.items()}
-    try:
-        import torch
-
-        from ksapr.export.onnx_export import ARCHS, ExportOptions, build_canonical
-
-        arch = sess.info.architecture
-        if arch in ARCHS:
-            import torch
-
-            tm, _, _, _ = build_canonical(
-                ExportOptions(arch, "random", "unused.onnx", dataset=sess.info.metadata.get("dataset", "7scenes"))
-            )
-            torch.set_num_threads(threads)
-            xt = torch.from_numpy(x)
-            with torch.no_grad():
-                ms = interleaved_ms({"torch": lambda: tm(xt), "ort": lambda: sessions["fp32"].infer(x)}, 10)
-            d["model"]["torch_eager_ms"] = ms["torch"]
-            d["model"]["ort_over_torch"] = ms["ort"] / ms["torch"]
-    except ImportError:
-        d["model"]["torch_eager_ms"] = None
+    d: dict = {"model": {"file": str(model), "variants_ms": med,
+                         "variants_over_fp32": {k: v / med["fp32"] for k, v in med.items()}}}  # fmt: skip
     d["apr_gflops"] = flops / 1e9 / (med["fp32"] / 1e3)
     d["apr_gflop_count"] = flops / 1e9
     d["gemm_peak_gflops"] = gemm_peak_gflops(threads)

@@ -4,27 +4,26 @@ from __future__ import annotations
 
 import sys
 
-from ksapr.cli_util import cli_entry, dumps
+from ksapr.cli_util import add_json, add_quiet, add_threads, cli_entry, dumps, make_parser
 
 
 def parser():
-    import argparse
-
-    p = argparse.ArgumentParser(
-        prog="ksapr-bench",
-        description="Per-stage CPU profile of the KS-APR runtime, side by side with the paper's iPhone and PC figures.",
+    p = make_parser(
+        "ksapr-bench",
+        "Per-stage CPU profile of the KS-APR runtime, side by side with the paper's iPhone and PC figures.",
     )
-    p.add_argument("--db", required=True)
+    p.add_argument("--db", required=True, help="database .ksdb")
     p.add_argument("--model", help="exported ONNX APR (timed on every frame)")
     p.add_argument("--pred", help="pose file; with --model it drives retrieval while the model is timed")
     p.add_argument("--image-root", help="query images (names as in --pred); default: the database's own images")
-    p.add_argument("--frames", type=int, default=30)
-    p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--mode", default="both", choices=["paper", "fast", "both"])
+    p.add_argument("--frames", type=int, default=30, help="measured frames per mode (after the warm-up)")
+    p.add_argument("--warmup", type=int, default=3, help="frames run first and not measured")
+    add_threads(p)
+    p.add_argument("--mode", default="both", choices=["paper", "fast", "both"], help="which pipeline(s) to profile")
     p.add_argument("--sweep", action="store_true", help="retrieval / matching / SIFT scaling tables (+ PNG plots)")
-    p.add_argument("--out", help="write bench.md, bench.json (and plots) here")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", help="report folder: bench.md, bench.json (and plots) are written there")
+    add_json(p, "the report")
+    add_quiet(p)
     return p
 
 
@@ -35,19 +34,17 @@ def main(argv=None) -> int:
 
     a = parser().parse_args(argv)
     modes = ("paper", "fast") if a.mode == "both" else (a.mode,)
-    r = run_bench(
-        BenchOptions(
-            a.db, a.model, a.pred, a.image_root, a.frames, a.warmup, a.threads, modes, a.sweep, progress=not a.json
-        )
-    )
+    o = BenchOptions(a.db, a.model, a.pred, a.image_root, a.frames, a.warmup, a.threads, modes, a.sweep,
+                     progress=not (a.json or a.quiet))  # fmt: skip
+    r = run_bench(o)
     files = write_reports(r, a.out) if a.out else []
     if a.json:
-        print(dumps(r))
+        print(dumps(r.to_dict()))
         return 0
     print("\n".join(stage_table(r)))
     print("\n".join(summary_lines(r)))
-    if "sweep" in r:
-        print("\n".join(sweep_lines(r["sweep"])))
+    if r.sweep:
+        print("\n".join(sweep_lines(r.sweep)))
     for f in files:
         print(f"wrote {f}")
     return 0

@@ -21,11 +21,17 @@ ROWS = (
 )
 
 
+def _as_dict(r) -> dict:
+    """The report functions format the JSON form of a :class:`~ksapr.device_bench.bench.BenchReport`."""
+    return r.to_dict() if hasattr(r, "to_dict") else r
+
+
 def _f(d, key="median"):
     return "-" if not d else f"{d[key]:.2f}"
 
 
-def stage_table(r: dict) -> list[str]:
+def stage_table(r) -> list[str]:
+    r = _as_dict(r)
     modes = list(r["stages"])
     head = (
         "| stage | " + " | ".join(f"{m} median / p90 (ms)" for m in modes) + " | paper PC | paper iPhone 14 Pro Max |"
@@ -39,7 +45,8 @@ def stage_table(r: dict) -> list[str]:
     return lines
 
 
-def summary_lines(r: dict) -> list[str]:
+def summary_lines(r) -> list[str]:
+    r = _as_dict(r)
     out = []
     if "apr_alone" in r:
         out.append(f"APR alone (decode + preprocess + inference): {r['apr_alone']['median']:.2f} ms median")
@@ -67,15 +74,7 @@ def summary_lines(r: dict) -> list[str]:
             f"APR: {r['apr_gflop_count']:.2f} GFLOP per frame → {r['apr_gflops']:.1f} GFLOP/s achieved vs "
             f"{r['gemm_peak_gflops']:.1f} GFLOP/s float32 GEMM peak ({100 * r['apr_share_of_peak']:.0f}%)"
         )
-        out.append(
-            "model variants (ms): "
-            + ", ".join(f"{k} {v:.2f}" for k, v in m["variants_ms"].items())
-            + (
-                f"; torch eager {m['torch_eager_ms']:.2f} (ORT ÷ torch {m['ort_over_torch']:.2f})"
-                if m.get("torch_eager_ms")
-                else "; torch not installed"
-            )
-        )
+        out.append("model variants (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in m["variants_ms"].items()))
     e = r["env"]
     out.append(
         f"env: {e['cpu']}, {e['cores']} cores, threads {e['threads']}, onnxruntime {e['onnxruntime']}, "
@@ -95,7 +94,8 @@ def sweep_lines(sw: dict) -> list[str]:
     return out
 
 
-def markdown(r: dict) -> str:
+def markdown(r) -> str:
+    r = _as_dict(r)
     lines = ["# ksapr-bench report", "", f"{r['n_frames']} frames per mode, modes interleaved frame by frame.", ""]
     lines += stage_table(r) + [""] + [f"- {s}" for s in summary_lines(r)]
     if "sweep" in r:
@@ -134,7 +134,8 @@ def plots(sw: dict, out: Path) -> list[str]:
     return files
 
 
-def write_reports(r: dict, out: str | Path) -> list[str]:
+def write_reports(r, out: str | Path) -> list[str]:
+    r = _as_dict(r)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "bench.json", json.dumps(json.loads(dumps(r)), indent=1) + "\n")

@@ -5,45 +5,71 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ksapr.cli_util import cli_entry, dumps
+from ksapr.cli_util import add_json, add_quiet, add_subparser, add_threads, cli_entry, dumps, make_parser
+from ksapr.errors import KsaprError
 
 
 def _add_db(sub):
-    p = sub.add_parser("db", help="pack a dataset's pose-labelled training images into a .ksdb")
-    p.add_argument("dataset", help="dataset folder (7-Scenes scene, Cambridge scene, NeRF folder or image root)")
+    from ksapr.datasets import LAYOUTS, SPLITS
+    from ksapr.export.dbpack import DEFAULT_JPEG_QUALITY, DEFAULT_PNG_LEVEL, ENCODINGS, KEYPOINT_DTYPES
+    from ksapr.runtime.features import FeatureOptions
+
+    f = FeatureOptions()
+    p = add_subparser(sub, "db", "pack a dataset's pose-labelled training images into a .ksdb")
+    p.add_argument("dataset_pos", nargs="?", metavar="DATASET", help="same as --dataset")
+    p.add_argument("--dataset", help="dataset folder (7-Scenes scene, Cambridge scene, NeRF folder or image root)")
     p.add_argument("--out", required=True, help="output .ksdb file (written atomically)")
-    p.add_argument("--layout", default="auto", choices=["auto", "7scenes", "cambridge", "posefile", "nerf"])
-    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--layout", default="auto", choices=["auto", *LAYOUTS], help="dataset layout")
+    p.add_argument("--split", default="train", choices=list(SPLITS), help="which split to pack")
     p.add_argument("--poses", help="pose file; with --layout posefile the images to pack, else replaces poses by name")
     p.add_argument("--pose-frame", help="override the recorded pose frame (free text)")
     p.add_argument("--camera-axes", choices=["opencv", "opengl"], help="override the recorded camera axes")
-    p.add_argument("--encoding", default="jpeg", choices=["jpeg", "png", "raw"])
-    p.add_argument("--quality", type=int, help="JPEG quality 1-100 (default 85) or PNG level 0-9 (default 3)")
-    p.add_argument("--features", default="sift", choices=["sift", "none"])
-    p.add_argument("--max-features", type=int, default=0, help="keep the N strongest keypoints (0 = all)")
-    p.add_argument("--keypoints", default="float32", choices=["float32", "float16"], help="keypoint storage dtype")
-    p.add_argument("--image-size", type=int, nargs=2, metavar=("RESIZE", "CROP"), default=(384, 380))
-    p.add_argument("--dth", type=float, help="d_th (default per layout: 7scenes 0.2, cambridge 1.5)")
-    p.add_argument("--gamma", type=int, help="γ (default per layout: 7scenes 30, cambridge 20; --calibrate sets it)")
-    p.add_argument("--ratio", type=float, help="Lowe ratio (default 0.7; 0.5 for repetitive scenes)")
-    p.add_argument("--calibrate", action="store_true", help="suggest γ from far-apart training pairs (paper §3.5)")
-    p.add_argument("--calibration-pairs", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--encoding", default="jpeg", choices=list(ENCODINGS), help="stored image encoding")
+    p.add_argument(
+        "--quality",
+        type=int,
+        help=f"JPEG quality 1-100 (default {DEFAULT_JPEG_QUALITY}) or PNG level 0-9 (default {DEFAULT_PNG_LEVEL})",
+    )
+    p.add_argument("--features", default="sift", choices=["sift", "none"], help="precomputed local features")
+    p.add_argument("--max-features", type=int, default=f.max_features, help="keep the N strongest keypoints (0 = all)")
+    p.add_argument("--keypoints", default="float32", choices=list(KEYPOINT_DTYPES), help="keypoint storage dtype")
+    p.add_argument(
+        "--image-size",
+        type=int,
+        nargs=2,
+        metavar=("RESIZE", "CROP"),
+        default=(f.resize, f.crop),
+        help="resize to RESIZE² then centre-crop CROP² (the paper: 384, 380)",
+    )
+    p.add_argument("--dth", type=float, help="d_th in scene units (default per layout, see ksapr.params.KS_DEFAULTS)")
+    p.add_argument("--gamma", type=int, help="γ (default per layout; with --calibrate the calibrated value)")
+    p.add_argument("--ratio", type=float, help="Lowe ratio (default per layout: 0.7; use 0.5 for repetitive scenes)")
+    p.add_argument("--calibrate", action="store_true", help="calibrate γ from far-apart training pairs (paper §3.5)")
+    p.add_argument("--calibration-pairs", type=int, default=200, help="training pairs drawn for --calibrate")
+    p.add_argument("--seed", type=int, default=0, help="seed of the calibration pair draw")
+    p.add_argument("--workers", type=int, default=1, help="worker processes for image packing")
     p.add_argument("--strict", action="store_true", help="a listed image file that is missing is an error")
     p.add_argument("--allow-missing", action="store_true", help="with --poses: drop images without a pose")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_json(p, "the summary")
+    add_quiet(p)
 
 
 def _add_model(sub):
-    p = sub.add_parser("model", help="export an APR checkpoint to canonical ONNX (+ checks and variants)")
-    p.add_argument("arch", help="posenet-resnet34 | dfnet | ms-transformer | my.module:factory")
+    from ksapr.export.archs import ARCHS, LAYOUTS
+    from ksapr.export.onnx_export import OPSETS
+
+    p = add_subparser(sub, "model", "export an APR checkpoint to canonical ONNX (+ checks and variants)")
+    p.add_argument("arch", help=" | ".join(ARCHS) + " | my.module:factory (a custom model)")
     p.add_argument("--weights", required=True, help="checkpoint (.pth/.pt) or 'random' (seeded, untrained)")
     p.add_argument("--out", required=True, help="output .onnx (variants are written beside it)")
-    p.add_argument("--dataset", default="7scenes", choices=["7scenes", "cambridge"])
-    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"))
-    p.add_argument("--opset", type=int, default=15)
+    p.add_argument(
+        "--layout",
+        choices=list(LAYOUTS),
+        help="dataset family the model was trained on: sets defaults and the recorded pose frame "
+        "(without it the model records no frame and is not checked against databases)",
+    )
+    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"), help="model input (default per architecture)")
+    p.add_argument("--opset", type=int, default=15, help=f"ONNX opset ({OPSETS[0]}..{OPSETS[1]}; Sentis: ≤ 15)")
     p.add_argument(
         "--quat-convention",
         choices=["c2w", "w2c"],
@@ -51,7 +77,9 @@ def _add_model(sub):
     )
     p.add_argument("--frame-stats", help="DFNet: pose_avg_stats.txt, to output dataset poses")
     p.add_argument("--scene-index", type=int, help="MS-Transformer: fixed scene (default: argmax)")
-    p.add_argument("--output", choices=["xyzq", "matrix3x4", "position+rotation"], help="custom models")
+    p.add_argument(
+        "--output", choices=["xyzq", "matrix3x4", "position+rotation"], help="custom models: raw output kind"
+    )
     p.add_argument(
         "--preprocess",
         default="resize",
@@ -60,14 +88,17 @@ def _add_model(sub):
     )
     p.add_argument("--pose-frame", help="override the recorded pose frame")
     p.add_argument("--camera-axes", choices=["opencv", "opengl"], help="override the recorded camera axes")
-    p.add_argument("--quantize", choices=["int8"])
-    p.add_argument("--fp16", action="store_true")
+    p.add_argument(
+        "--quantize", choices=["int8"], help="also write an int8 variant (static QDQ with calibration images)"
+    )
+    p.add_argument("--fp16", action="store_true", help="also write an fp16 variant")
     p.add_argument("--ort", action="store_true", help="also write the ORT-format model and check mobile usability")
     p.add_argument("--calibration-images", help="folder of images for static int8 calibration")
-    p.add_argument("--parity-images", help="folder of images for the onnxruntime-vs-torch check")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--parity-images", help="folder of images for the onnxruntime-vs-torch check (default: synthetic)")
+    add_threads(p)
+    p.add_argument("--seed", type=int, default=0, help="seed of 'random' weights and synthetic parity images")
+    add_json(p, "the export report")
+    add_quiet(p)
 
 
 def run_model(a) -> int:
@@ -77,7 +108,7 @@ def run_model(a) -> int:
         arch=a.arch,
         weights=a.weights,
         out=a.out,
-        dataset=a.dataset,
+        layout=a.layout,
         input_size=tuple(a.input_size) if a.input_size else None,
         opset=a.opset,
         quat_convention=a.quat_convention,
@@ -95,7 +126,8 @@ def run_model(a) -> int:
         threads=a.threads,
         seed=a.seed,
     )
-    rep = export_model(o, progress=(lambda s: None) if a.json else (lambda s: print(s, file=sys.stderr)))
+    quiet = a.json or a.quiet
+    rep = export_model(o, progress=(lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr)))
     if a.json:
         print(dumps(rep.to_dict()))
         return 0
@@ -110,14 +142,16 @@ def run_model(a) -> int:
 
 
 def _add_unity(sub):
-    p = sub.add_parser("unity", help="assemble (or --verify) a Unity + OpenCVforUnity bundle")
+    p = add_subparser(sub, "unity", "assemble (or --verify) a Unity + OpenCVforUnity bundle")
     p.add_argument("--model", help="exported ONNX APR")
     p.add_argument("--db", help=".ksdb database")
     p.add_argument("--out", help="bundle folder (written atomically)")
     p.add_argument("--zip", action="store_true", help="also write OUT.zip")
     p.add_argument("--verify", metavar="DIR", help="check an existing bundle instead of building one")
-    p.add_argument("--allow-convention-mismatch", action="store_true")
-    p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--allow-convention-mismatch", action="store_true", help="bundle a model and database that disagree on frames"
+    )
+    add_json(p, "the bundle (or verification) report")
 
 
 def run_unity(a) -> int:
@@ -127,29 +161,18 @@ def run_unity(a) -> int:
     if a.verify:
         r = verify_bundle(a.verify)
         print(
-            dumps(r)
+            dumps(r.to_dict())
             if a.json
-            else f"{r['bundle']}: ok — {r['files']} files match the manifest, "
-            f"model runs (pose {[f'{v:.3g}' for v in r['model_pose_on_image0']]} on stored image 0), "
-            f"Unity Sentis compatible: {r['unity_compatible']}"
+            else f"{r.bundle}: ok — {r.files} files match the manifest, "
+            f"model runs (pose {[f'{v:.3g}' for v in r.model_pose_on_image0]} on stored image 0), "
+            f"Unity Sentis compatible: {r.unity_compatible}"
         )
         return 0
     if not (a.model and a.db and a.out):
         raise BundleError("need --model, --db and --out (or --verify DIR)")
     rep = build_bundle(a.model, a.db, a.out, a.zip, a.allow_convention_mismatch)
     if a.json:
-        print(
-            dumps(
-                {
-                    "out": str(rep.out),
-                    "scene": rep.scene,
-                    "files": rep.files,
-                    "unity_compatible": rep.unity_compatible,
-                    "problems": rep.problems,
-                    "zip": str(rep.zip_path) if rep.zip_path else None,
-                }
-            )
-        )
+        print(dumps(rep.to_dict()))
         return 0
     print(f"bundle for scene {rep.scene!r} → {rep.out}")
     for rel, f in rep.files.items():
@@ -160,9 +183,9 @@ def run_unity(a) -> int:
 
 
 def _add_inspect(sub):
-    p = sub.add_parser("inspect", help="check every checksum of a .ksdb and describe it")
-    p.add_argument("file")
-    p.add_argument("--json", action="store_true")
+    p = add_subparser(sub, "inspect", "check every checksum of a .ksdb and describe it")
+    p.add_argument("file", help="the .ksdb to check")
+    add_json(p, "the description")
 
 
 def run_db(a) -> int:
@@ -170,124 +193,73 @@ def run_db(a) -> int:
     from ksapr.export.dbpack import PackOptions, pack_dataset
     from ksapr.runtime.features import FeatureOptions
 
-    ds = load_dataset(a.dataset, a.layout, a.split, a.poses, a.strict, a.allow_missing)
+    if (a.dataset is None) == (a.dataset_pos is None):
+        raise KsaprError("give the dataset folder once: --dataset DIR (or as the first argument)")
+    ds = load_dataset(a.dataset or a.dataset_pos, a.layout, a.split, a.poses, a.strict, a.allow_missing)
     if a.pose_frame:
         ds.pose_frame = a.pose_frame
     if a.camera_axes:
         ds.camera_axes = a.camera_axes
-    d = ds.defaults
-    img = FeatureOptions(resize=a.image_size[0], crop=a.image_size[1])
-    feats = (
-        None
-        if a.features == "none"
-        else FeatureOptions(
-            resize=a.image_size[0], crop=a.image_size[1], detector=a.features, max_features=a.max_features
-        )
-    )
-    quality = a.quality if a.quality is not None else (3 if a.encoding == "png" else 85)
     opts = PackOptions(
         encoding=a.encoding,
-        quality=quality,
-        features=feats,
-        image=img,
+        quality=a.quality,
+        features=FeatureOptions(resize=a.image_size[0], crop=a.image_size[1], max_features=a.max_features),
+        store_features=a.features != "none",
         keypoint_dtype=a.keypoints,
-        d_th=a.dth if a.dth is not None else d.d_th,
-        gamma=a.gamma if a.gamma is not None else (None if a.calibrate else d.gamma),
-        ratio=a.ratio if a.ratio is not None else d.ratio,
+        d_th=a.dth,
+        gamma=a.gamma,
+        ratio=a.ratio,
         calibrate=a.calibrate,
         calibration_pairs=a.calibration_pairs,
         seed=a.seed,
-        workers=max(1, a.workers),
+        workers=a.workers,
         progress=not (a.quiet or a.json),
     )
     s = pack_dataset(ds, a.out, opts)
     if a.json:
+        print(dumps(s.to_dict()))
+        return 0
+    c = s.calibration
+    if c is not None and c.suggested_gamma is None:
+        print(f"calibration: {c.note}")
+    elif c is not None:
         print(
-            dumps(
-                {
-                    "out": str(s.path),
-                    "n_images": s.n_images,
-                    "missing_images": s.n_missing,
-                    "file_bytes": s.file_bytes,
-                    "image_bytes": s.image_bytes,
-                    "feature_bytes": s.feature_bytes,
-                    "seconds": s.seconds,
-                    "gamma": s.gamma,
-                    "calibration": s.calibration,
-                }
-            )
+            f"calibration: {c.pairs} pairs farther apart than d_th={c.d_th:g}: good matches "
+            f"p50 {c.p50:.0f}, p90 {c.p90:.0f}, p99 {c.p99:.0f}, max {c.max} → suggested γ = {c.suggested_gamma}"
         )
-    else:
-        if s.calibration:
-            c = s.calibration
-            if c.get("suggested_gamma") is None:
-                print(f"calibration: {c['note']}")
-            else:
-                print(
-                    f"calibration: {c['pairs']} pairs farther apart than d_th={opts.d_th}: good matches "
-                    f"p50 {c['p50']:.0f}, p90 {c['p90']:.0f}, p99 {c['p99']:.0f}, max {c['max']} "
-                    f"→ suggested γ = {c['suggested_gamma']}"
-                )
-        print(s.line())
+    print(s.line())
     return 0
 
 
-def inspect_info(path) -> dict:
+def run_inspect(a) -> int:
     from ksapr.runtime.database import open_database
 
-    with open_database(path) as db:
-        db.verify()
-        m = db.metadata
-        sec = db.section_bytes()
-        return {
-            "file": str(path),
-            "n_images": db.n,
-            "image_size": list(db.image_size),
-            "encoding": db.encoding,
-            "features": m["feature_detector"] or None,
-            "n_keypoints_total": db.n_keypoints(),
-            "image_bytes": sec["image_bytes"],
-            "feature_bytes": sec["feature_bytes"],
-            "file_bytes": db.file_bytes,
-            "params": {"d_th": db.params.d_th, "gamma": db.params.gamma, "ratio": db.params.ratio},
-            "pose_frame": m["pose_frame"],
-            "camera_axes": m["camera_axes"],
-            "scene": m["scene"],
-            "source_layout": m["source_layout"],
-            "missing_images": m["extra"].get("missing_images"),
-            "calibration": m["calibration"],
-            "tool_version": m["tool_version"],
-            "format_version": m["format_version"],
-            "checksum_ok": True,
-        }
-
-
-def run_inspect(a) -> int:
-    info = inspect_info(a.file)
+    with open_database(a.file) as db:
+        info = db.describe()
     if a.json:
-        print(dumps(info))
+        print(dumps(info.to_dict()))
         return 0
-    n = max(info["n_images"], 1)
-    p = info["params"]
+    n = max(info.n_images, 1)
     print(
-        f"{info['file']}: {info['n_images']} images {info['image_size'][0]}x{info['image_size'][1]} "
-        f"{info['encoding']}, scene {info['scene']!r} ({info['source_layout']})"
+        f"{info.file}: {info.n_images} images {info.image_size[0]}x{info.image_size[1]} "
+        f"{info.encoding}, scene {info.scene!r} ({info.source_layout})"
     )
-    print(f"  features: {info['features'] or 'none'} ({info['n_keypoints_total']} keypoints)")
+    print(f"  features: {info.features or 'none'} ({info.n_keypoints_total} keypoints)")
     print(
-        f"  bytes: images {info['image_bytes'] / n / 1024:.1f} KiB/image, features "
-        f"{info['feature_bytes'] / n / 1024:.1f} KiB/image, file {info['file_bytes'] / 1e6:.2f} MB"
+        f"  bytes: images {info.image_bytes / n / 1024:.1f} KiB/image, features "
+        f"{info.feature_bytes / n / 1024:.1f} KiB/image, file {info.file_bytes / 1e6:.2f} MB"
     )
+    p = info.params
     print(f"  params: d_th {p['d_th']:g}, γ {p['gamma']}, ratio {p['ratio']:g}")
-    print(f"  poses: frame {info['pose_frame']!r}, camera axes {info['camera_axes']}")
-    if info["missing_images"]:
-        print(f"  {info['missing_images']} listed image(s) were missing at packing time")
+    print(f"  poses: frame {info.pose_frame!r}, camera axes {info.camera_axes}")
+    if info.missing_images:
+        print(f"  {info.missing_images} listed image(s) were missing at packing time")
     print("  checksums: ok")
     return 0
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="ksapr-export", description="Export APR models and databases for KS-APR.")
+    ap = make_parser("ksapr-export", "Export APR models and databases for KS-APR, and Unity bundles.")
     sub = ap.add_subparsers(dest="cmd", required=True)
     _add_model(sub)
     _add_db(sub)

@@ -6,7 +6,7 @@ import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -16,27 +16,35 @@ from tqdm import tqdm
 from ksapr.datasets import Dataset
 from ksapr.errors import DatasetError, KsaprError
 from ksapr.export.ksdb_writer import DatabaseContent, write_database
+from ksapr.params import DEFAULT_PARAMS, KsParams
 from ksapr.runtime.database import decode_stored_image
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions, preprocess
 from ksapr.runtime.matching import count_good_matches_gemm
+from ksapr.schema.layout import ENCODING_IDS, KEYPOINT_DTYPES
 
-ENCODINGS = ("jpeg", "png", "raw")
+ENCODINGS = tuple(ENCODING_IDS)  # from ksdb.fbs (ksapr.schema.layout)
 #: Default JPEG quality (progressive, optimised Huffman tables).  Measured on the 50 fox photos at
 #: 380² gray (ratio-test matches to each image's nearest view, summed, vs raw pixels):
 #: q86 26 315 B/image −1.8%; q85 25 021 B (24.4 KiB) −2.6%; q84 24 432 B −3.0%; q82 22 719 B −4.3%.
 DEFAULT_JPEG_QUALITY = 85
+DEFAULT_PNG_LEVEL = 3
 
 
 @dataclass(frozen=True)
 class PackOptions:
+    """How to pack.  ``features`` is the one preprocessing + detector configuration: stored images
+    are resized / cropped by it, and (with ``store_features``) its SIFT runs on them.  ``d_th`` /
+    ``gamma`` / ``ratio`` left None take the dataset layout's named configuration
+    (:data:`ksapr.params.KS_DEFAULTS`); with ``calibrate`` and no ``gamma``, the calibrated value."""
+
     encoding: str = "jpeg"
-    quality: int = DEFAULT_JPEG_QUALITY  # JPEG quality, or PNG compression level 0-9
-    features: FeatureOptions | None = field(default_factory=FeatureOptions)  # None: no precomputed features
-    image: FeatureOptions = field(default_factory=FeatureOptions)  # resize / crop of stored images
+    quality: int | None = None  # JPEG quality 1-100 or PNG level 0-9; None: the encoding's default
+    features: FeatureOptions = field(default_factory=FeatureOptions)
+    store_features: bool = True
     keypoint_dtype: str = "float32"
-    d_th: float = 0.2
-    gamma: int | None = 30  # None with calibrate: use the calibrated value
-    ratio: float = 0.7
+    d_th: float | None = None
+    gamma: int | None = None
+    ratio: float | None = None
     calibrate: bool = False
     calibration_pairs: int = 200
     seed: int = 0
@@ -46,14 +54,24 @@ class PackOptions:
     def __post_init__(self):
         if self.encoding not in ENCODINGS:
             raise KsaprError(f"unknown encoding {self.encoding!r}; choose one of {', '.join(ENCODINGS)}")
+        if self.quality is None:
+            object.__setattr__(self, "quality", DEFAULT_PNG_LEVEL if self.encoding == "png" else DEFAULT_JPEG_QUALITY)
         if self.encoding == "jpeg" and not 1 <= self.quality <= 100:
             raise KsaprError(f"JPEG --quality must be 1..100, got {self.quality}")
         if self.encoding == "png" and not 0 <= self.quality <= 9:
             raise KsaprError(f"PNG --quality is the compression level 0..9, got {self.quality}")
-        if not (self.d_th > 0 and 0 < self.ratio <= 1):
-            raise KsaprError(f"need d_th > 0 and 0 < ratio <= 1 (got {self.d_th}, {self.ratio})")
-        if self.keypoint_dtype not in ("float32", "float16"):
-            raise KsaprError(f"keypoint dtype must be float32 or float16, got {self.keypoint_dtype!r}")
+        if self.keypoint_dtype not in KEYPOINT_DTYPES:
+            raise KsaprError(f"keypoint dtype must be one of {', '.join(KEYPOINT_DTYPES)}, got {self.keypoint_dtype!r}")
+        if not 1 <= self.calibration_pairs <= 100_000:
+            raise KsaprError(f"--calibration-pairs must be in 1..100000, got {self.calibration_pairs}")
+        if not 1 <= self.workers <= 256:
+            raise KsaprError(f"--workers must be in 1..256, got {self.workers}")
+        # Validate what was given now (before any image is read); the layout fills the rest.
+        DEFAULT_PARAMS.override(self.d_th, self.gamma, self.ratio)
+
+    def params(self, layout_defaults: KsParams) -> KsParams:
+        """d_th / gamma / ratio in force for a dataset whose layout defaults are ``layout_defaults``."""
+        return layout_defaults.override(self.d_th, self.gamma, self.ratio)
 
 
 @dataclass
@@ -66,7 +84,23 @@ class PackSummary:
     feature_bytes: int
     seconds: float
     gamma: int
-    calibration: dict | None
+    calibration: GammaCalibration | None
+    params: KsParams | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "out": str(self.path),
+            "n_images": self.n_images,
+            "missing_images": self.n_missing,
+            "file_bytes": self.file_bytes,
+            "image_bytes": self.image_bytes,
+            "feature_bytes": self.feature_bytes,
+            "seconds": self.seconds,
+            "d_th": self.params.d_th if self.params else None,
+            "gamma": self.gamma,
+            "ratio": self.params.ratio if self.params else None,
+            "calibration": self.calibration.to_dict() if self.calibration else None,
+        }
 
     def line(self) -> str:
         n = max(self.n_images, 1)
@@ -100,15 +134,15 @@ _EXTRACTOR = None
 
 
 def _process(job):
-    """Worker: one image file → (encoded bytes, keypoints, descriptors)."""
+    """Worker: one image file → (encoded bytes, keypoints, descriptors) (features None if not wanted)."""
     global _EXTRACTOR
-    path, opts = job
+    path, opts, want_features = job
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise DatasetError(f"{path}: cannot read image (missing, empty or not an image)")
-    gray = preprocess(img, opts.image)
+    gray = preprocess(img, opts.features)
     blob = encode_image(gray, opts.encoding, opts.quality)
-    if opts.features is None:
+    if not want_features:
         return blob, None, None
     if _EXTRACTOR is None or _EXTRACTOR.opts != opts.features:
         _EXTRACTOR = FeatureExtractor(opts.features)
@@ -117,9 +151,33 @@ def _process(job):
     return blob, kp, desc
 
 
+@dataclass
+class GammaCalibration:
+    """Paper §3.5: good-match counts between training pairs farther apart than d_th."""
+
+    pairs: int
+    suggested_gamma: int | None  # the maximum (the paper's rule); None without pairs
+    d_th: float
+    ratio: float
+    seed: int
+    max: int | None = None
+    p50: float | None = None
+    p90: float | None = None
+    p99: float | None = None
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if v is not None or k == "suggested_gamma"}
+
+
 def calibrate_gamma(
-    positions: np.ndarray, descriptors: list[np.ndarray], d_th: float, ratio: float, max_pairs: int = 200, seed: int = 0
-) -> dict:
+    positions: np.ndarray,
+    descriptors: list[np.ndarray],
+    d_th: float,
+    ratio: float,
+    max_pairs: int = 200,
+    seed: int = 0,
+) -> GammaCalibration:
     """Paper §3.5: γ = the maximum good-match count between training pairs farther apart than d_th.
 
     Pairs are drawn at random (seeded) among those farther apart than ``d_th``; at most
@@ -135,22 +193,16 @@ def calibrate_gamma(
             pairs.add((min(i, j), max(i, j)))
     counts = np.array([count_good_matches_gemm(descriptors[i], descriptors[j], ratio) for i, j in sorted(pairs)])
     if len(counts) == 0:
-        return {"pairs": 0, "suggested_gamma": None, "note": f"no image pairs farther apart than d_th={d_th}"}
+        return GammaCalibration(0, None, d_th, ratio, seed, note=f"no image pairs farther apart than d_th={d_th}")
     p = {f"p{k}": float(np.percentile(counts, k)) for k in (50, 90, 99)}
-    return {
-        "pairs": len(counts),
-        "seed": seed,
-        "d_th": d_th,
-        "ratio": ratio,
-        "max": int(counts.max()),
-        **p,
-        "suggested_gamma": int(counts.max()),
-    }
+    return GammaCalibration(len(counts), int(counts.max()), d_th, ratio, seed, max=int(counts.max()), **p)
 
 
 def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> PackSummary:
     t0 = time.perf_counter()
-    jobs = [(p, opts) for p in ds.paths]
+    ks = opts.params(ds.defaults)  # validated before any image is read
+    want_features = opts.store_features or opts.calibrate
+    jobs = [(p, opts, want_features) for p in ds.paths]
     results = []
     bar = tqdm(total=len(jobs), desc="packing", unit="img", disable=not opts.progress, leave=False)
     try:
@@ -166,33 +218,28 @@ def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> Pack
     finally:
         bar.close()
     blobs = [r[0] for r in results]
-    feats = None if opts.features is None else [(r[1], r[2]) for r in results]
+    feats = [(r[1], r[2]) for r in results] if opts.store_features else None
     calib = None
-    gamma = opts.gamma if opts.gamma is not None else 30
+    gamma = ks.gamma
     if opts.calibrate:
-        if feats is not None:
-            descs = [f[1] for f in feats]
-        else:
-            ex = FeatureExtractor(opts.image)
-            size = (opts.image.crop, opts.image.crop)
-            descs = [ex(decode_stored_image(b, opts.encoding, size))[1] for b in blobs]
-        calib = calibrate_gamma(ds.poses.t, descs, opts.d_th, opts.ratio, opts.calibration_pairs, opts.seed)
-        if opts.gamma is None and calib.get("suggested_gamma") is not None:
-            gamma = calib["suggested_gamma"]
-    fo = opts.features
+        descs = [r[2] for r in results]
+        calib = calibrate_gamma(ds.poses.t, descs, ks.d_th, ks.ratio, opts.calibration_pairs, opts.seed)
+        if opts.gamma is None and calib.suggested_gamma is not None:
+            gamma = calib.suggested_gamma
+    fo = opts.features if opts.store_features else None
     content = DatabaseContent(
         names=list(ds.names),
         positions=ds.poses.t,
         rotations=ds.poses.q,
         images=blobs,
-        image_size=(opts.image.crop, opts.image.crop),
+        image_size=(opts.features.crop, opts.features.crop),
         encoding=opts.encoding,
         jpeg_quality=opts.quality if opts.encoding == "jpeg" else -1,
-        resize=opts.image.resize,
-        crop=opts.image.crop,
-        d_th=opts.d_th,
+        resize=opts.features.resize,
+        crop=opts.features.crop,
+        d_th=ks.d_th,
         gamma=int(gamma),
-        ratio=opts.ratio,
+        ratio=ks.ratio,
         features=feats,
         feature_detector="" if fo is None else fo.detector,
         feature_params_json="" if fo is None else fo.params_json(),
@@ -203,11 +250,11 @@ def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> Pack
         pose_frame=ds.pose_frame,
         camera_axes=ds.camera_axes,
         pose_note=ds.pose_note,
-        calibration_json=json.dumps(calib) if calib else "",
+        calibration_json=json.dumps(calib.to_dict()) if calib else "",
         extra_json=json.dumps({"split": ds.split, "missing_images": len(ds.missing)}),
     )
     size = write_database(out, content)
-    kp_item = 4 if opts.keypoint_dtype == "float32" else 2
+    kp_item = np.dtype(KEYPOINT_DTYPES[opts.keypoint_dtype]).itemsize
     fbytes = 0 if feats is None else sum(len(k) * 2 * kp_item + d.size for k, d in feats)
     return PackSummary(
         Path(out),
@@ -219,4 +266,5 @@ def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> Pack
         time.perf_counter() - t0,
         int(gamma),
         calib,
+        ks,
     )

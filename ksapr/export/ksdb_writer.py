@@ -12,10 +12,11 @@ import numpy as np
 
 from ksapr import __version__
 from ksapr.io import atomic_write_bytes
-from ksapr.runtime.database import ENCODING_IDS, KEYPOINT_DTYPES
+from ksapr.params import DEFAULT_PARAMS
 from ksapr.schema import FILE_IDENTIFIER, FORMAT_VERSION
 from ksapr.schema.fb import Database as FDb
 from ksapr.schema.fb import Header as FHdr
+from ksapr.schema.layout import ENCODING_IDS, KEYPOINT_DTYPES
 
 
 @dataclass
@@ -31,9 +32,9 @@ class DatabaseContent:
     jpeg_quality: int = -1
     resize: int = 384
     crop: int = 380
-    d_th: float = 0.2
-    gamma: int = 30
-    ratio: float = 0.7
+    d_th: float = DEFAULT_PARAMS.d_th
+    gamma: int = DEFAULT_PARAMS.gamma
+    ratio: float = DEFAULT_PARAMS.ratio
     features: list[tuple[np.ndarray, np.ndarray]] | None = None  # per image (K×2 xy, K×D uint8)
     feature_detector: str = ""
     feature_params_json: str = ""

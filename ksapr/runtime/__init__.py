@@ -1,5 +1,56 @@
 """The reference on-device KS-APR pipeline: onnxruntime + OpenCV + numpy only (never torch).
 
 Stages, in the phone's order: decode → APR → pose-based retrieval (:mod:`.retrieval`) → SIFT on the
-query and the retrieved image → kNN matching + ratio test → keyframe decision.
+query and the retrieved image (:mod:`.features`) → kNN matching + ratio test (:mod:`.matching`) →
+keyframe decision (:mod:`.selector`).
+
+The public API (options → task → result, as in MediaPipe Tasks)::
+
+    from ksapr.runtime import KeyframeSelector, SelectorOptions, Mode
+
+    with KeyframeSelector(SelectorOptions("kings.ksdb", model="kings.onnx", mode=Mode.FAST)) as sel:
+        r = sel.process_file("seq2/frame00001.png")   # FrameResult: keyframe, reason, matches, timings
+
+Names are imported lazily, so ``import ksapr.runtime.retrieval`` stays light.
 """
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "KeyframeSelector": "selector",
+    "SelectorOptions": "selector",
+    "FrameResult": "selector",
+    "Mode": "selector",
+    "Reason": "selector",
+    "STAGES": "selector",
+    "Database": "database",
+    "open_database": "database",
+    "KsParams": "database",
+    "PoseRetriever": "retrieval",
+    "RetrievalOptions": "retrieval",
+    "FeatureOptions": "features",
+    "FeatureExtractor": "features",
+    "preprocess": "features",
+    "BFMatcher": "matching",
+    "GemmMatcher": "matching",
+    "OnnxApr": "apr",
+    "PoseFileApr": "apr",
+    "check_conventions": "conventions",
+    "RunSummary": "summary",
+    "summarize": "summary",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    mod = _EXPORTS.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'ksapr.runtime' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"ksapr.runtime.{mod}"), name)
+
+
+def __dir__():
+    return __all__

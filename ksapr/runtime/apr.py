@@ -158,6 +158,10 @@ class ModelInfo:
     output_name: str
     metadata: dict = field(default_factory=dict)
 
+    def conventions(self) -> dict:
+        """``pose_frame`` / ``camera_axes`` as recorded (empty: the model was not told)."""
+        return {"pose_frame": self.pose_frame, "camera_axes": self.camera_axes}
+
 
 def read_model_info(session, path) -> ModelInfo:
     meta = dict(session.get_modelmeta().custom_metadata_map)

@@ -8,16 +8,16 @@ import json
 import sys
 from pathlib import Path
 
-from ksapr.cli_util import accuracy_table, cli_entry, dumps
+from ksapr.cli_util import accuracy_table, add_json, add_quiet, add_threads, cli_entry, dumps, make_parser
 from ksapr.errors import KsaprError
 from ksapr.posefile import PoseSet, read_poses, write_poses
 from ksapr.runtime.evaluate import evaluate
 
 
 def _eval_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="ksapr-eval",
-        description="Score APR predictions as the KS-APR paper does; with --train/--dth also the "
+    p = make_parser(
+        "ksapr-eval",
+        "Score APR predictions as the KS-APR paper does; with --train/--dth also the "
         "frames kept by pose-based retrieval (paper Algorithm 1).",
     )
     p.add_argument("--pred", help="predictions: 'image_name x y z qw qx qy qz' per line")
@@ -35,7 +35,7 @@ def _eval_parser() -> argparse.ArgumentParser:
         help="score the frames present in both files and report the missing counts",
     )
     p.add_argument("--example", action="store_true", help="run on the built-in synthetic example (no files needed)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_json(p, "the scores")
     return p
 
 
@@ -82,7 +82,11 @@ def eval_main(argv=None) -> int:
 
 
 def _run_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ksapr-run", description="Run the KS-APR keyframe selector over frames.")
+    from ksapr.datasets import SPLITS
+    from ksapr.runtime.retrieval import QUAT_DISTANCES
+    from ksapr.runtime.selector import MODES
+
+    p = make_parser("ksapr-run", "Run the KS-APR keyframe selector over frames.")
     p.add_argument("--db", required=True, help="database .ksdb")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--model", help="exported ONNX APR")
@@ -91,18 +95,31 @@ def _run_parser() -> argparse.ArgumentParser:
     frames.add_argument("--image-root", help="folder the frame names are relative to")
     frames.add_argument("--dataset", help="dataset folder (7-Scenes, Cambridge, NeRF layout)")
     p.add_argument("--list", help="file of frame names (one per line) to process")
-    p.add_argument("--split", default="test", choices=["train", "test", "all"], help="with --dataset")
-    p.add_argument("--mode", default="fast", choices=["paper", "fast"])
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--dth", type=float)
-    p.add_argument("--gamma", type=int)
-    p.add_argument("--ratio", type=float)
+    p.add_argument("--split", default="test", choices=list(SPLITS), help="with --dataset: which split to run")
+    p.add_argument(
+        "--mode",
+        default="fast",
+        choices=list(MODES),
+        help="paper: as the paper timed it; fast: same decisions, overlapped",
+    )
+    add_threads(p)
+    p.add_argument("--dth", type=float, help="override the database's d_th (scene units)")
+    p.add_argument("--gamma", type=int, help="override the database's γ (good matches for a keyframe)")
+    p.add_argument("--ratio", type=float, help="override the database's Lowe ratio")
+    p.add_argument(
+        "--quat-distance",
+        default="euclidean",
+        choices=list(QUAT_DISTANCES),
+        help="retrieval's quaternion distance (euclidean is the paper's; sign_invariant a deviation)",
+    )
     p.add_argument("--gt", help="ground truth pose file (prints the paper table)")
-    p.add_argument("--out", help="write one JSON line per frame here")
-    p.add_argument("--kept", help="write the keyframes' predicted poses here (pose file format)")
-    p.add_argument("--allow-convention-mismatch", action="store_true")
-    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--out", help="write one JSON line per frame to this file")
+    p.add_argument("--kept", help="write the keyframes' predicted poses to this file (pose file format)")
+    p.add_argument(
+        "--allow-convention-mismatch", action="store_true", help="run a model and database that disagree on frames"
+    )
+    add_json(p, "the summary")
+    add_quiet(p)
     return p
 
 
@@ -167,6 +184,7 @@ def run_main(argv=None) -> int:
         gamma=a.gamma,
         ratio=a.ratio,
         threads=a.threads,
+        quat_distance=a.quat_distance,
         allow_convention_mismatch=a.allow_convention_mismatch,
     )
     results = []
@@ -174,9 +192,8 @@ def run_main(argv=None) -> int:
     with contextlib.ExitStack() as stack:
         sel = stack.enter_context(KeyframeSelector(opts))
         # The JSON lines go to a temp file renamed into place at the end — also after Ctrl-C.
-        fh = open(stack.enter_context(atomic_path(a.out)), "w") if a.out else None
-        if fh:
-            stack.callback(fh.close)  # runs before the rename
+        # entered after the temp path, so the file is closed before the rename
+        fh = stack.enter_context(open(stack.enter_context(atomic_path(a.out)), "w")) if a.out else None
         try:
             for name, path in tqdm(frames, desc=f"ksapr-run {a.mode}", unit="frame", disable=a.quiet or a.json):
                 r = sel.process_file(path, name)
@@ -188,9 +205,10 @@ def run_main(argv=None) -> int:
     if a.kept:
         kept = [r for r in results if r.keyframe]
         write_poses(a.kept, PoseSet([r.name for r in kept], [r.t for r in kept], [r.q for r in kept], a.kept))
-    s = summarize(results, gt)
-    s["mode"], s["d_th"], s["gamma"], s["ratio"] = a.mode, sel.d_th, sel.gamma, sel.ratio
-    s["interrupted"] = interrupted
+    summary = summarize(results, gt)
+    summary.mode, summary.d_th, summary.gamma, summary.ratio = a.mode, sel.d_th, sel.gamma, sel.ratio
+    summary.interrupted = interrupted
+    s = summary.to_dict()
     if a.json:
         print(dumps(s))
     else:

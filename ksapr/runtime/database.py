@@ -17,67 +17,21 @@ import mmap
 import os
 import struct
 import zlib
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ksapr.errors import DatabaseFormatError
+from ksapr.params import KsParams
 from ksapr.schema import FILE_IDENTIFIER, FORMAT_VERSION
+from ksapr.schema import layout as _layout
+from ksapr.schema.layout import ENCODING_IDS, ENCODINGS, KEYPOINT_DTYPES  # noqa: F401  (re-exported)
 
-ENCODINGS = {0: "raw", 1: "jpeg", 2: "png"}
-ENCODING_IDS = {v: k for k, v in ENCODINGS.items()}
-KEYPOINT_DTYPES = {"float32": np.float32, "float16": np.float16}
-
-# Field slots (declaration order in ksdb.fbs) → kind.  Scalars: struct format; vectors: element
-# numpy dtype; "str": string.  Keep in the order of the schema (tests cross-check with flatc code).
-HEADER_FIELDS = [
-    ("format_version", "I"),
-    ("n_images", "I"),
-    ("image_width", "I"),
-    ("image_height", "I"),
-    ("encoding", "B"),
-    ("jpeg_quality", "i"),
-    ("resize", "I"),
-    ("crop", "I"),
-    ("d_th", "f"),
-    ("gamma", "I"),
-    ("ratio", "f"),
-    ("feature_detector", "str"),
-    ("feature_params_json", "str"),
-    ("max_features", "I"),
-    ("keypoint_dtype", "str"),
-    ("descriptor_dim", "I"),
-    ("scene", "str"),
-    ("source_layout", "str"),
-    ("pose_frame", "str"),
-    ("camera_axes", "str"),
-    ("pose_note", "str"),
-    ("tool_version", "str"),
-    ("created_utc", "str"),
-    ("calibration_json", "str"),
-    ("extra_json", "str"),
-    ("poses_crc32", "I"),
-    ("names_crc32", "I"),
-    ("blob_index_crc32", "I"),
-]
-HEADER_DEFAULTS = {"encoding": 1, "jpeg_quality": -1}
-DATABASE_FIELDS = [
-    ("format_version", "I"),
-    ("header", np.uint8),
-    ("header_crc32", "I"),
-    ("positions", np.float32),
-    ("rotations", np.float32),
-    ("name_data", np.uint8),
-    ("name_offsets", np.uint32),
-    ("image_data", np.uint8),
-    ("image_offsets", np.uint64),
-    ("image_crc32", np.uint32),
-    ("keypoint_data", np.uint8),
-    ("descriptor_data", np.uint8),
-    ("feature_offsets", np.uint32),
-    ("feature_crc32", np.uint32),
-]
+# The layout comes from ksdb.fbs itself (ksapr.schema.layout): (name, kind) in slot order.
+HEADER_FIELDS = [(f.name, f.kind) for f in _layout.HEADER_FIELDS]
+HEADER_DEFAULTS = {f.name: f.default for f in _layout.HEADER_FIELDS}
+DATABASE_FIELDS = [(f.name, f.kind) for f in _layout.DATABASE_FIELDS]
 
 
 def decode_stored_image(blob, encoding: str, size: tuple[int, int]) -> np.ndarray | None:
@@ -155,13 +109,32 @@ class _Buf:
         return out
 
 
-@dataclass(frozen=True)
-class KsParams:
-    """KS-APR decision parameters stored in the database."""
+@dataclass
+class DatabaseInfo:
+    """What ``ksapr-export inspect`` reports (after every checksum was checked)."""
 
-    d_th: float
-    gamma: int
-    ratio: float
+    file: str
+    n_images: int
+    image_size: list[int]
+    encoding: str
+    features: str | None
+    n_keypoints_total: int
+    image_bytes: int
+    feature_bytes: int
+    file_bytes: int
+    params: dict
+    pose_frame: str
+    camera_axes: str
+    scene: str
+    source_layout: str
+    missing_images: int | None
+    calibration: dict | None
+    tool_version: str
+    format_version: int
+    checksum_ok: bool = True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
 class Database:
@@ -170,7 +143,7 @@ class Database:
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         try:
-            f = open(self.path, "rb")
+            f = open(self.path, "rb")  # noqa: SIM115 (closed by the `with f` below)
         except FileNotFoundError:
             raise DatabaseFormatError(f"{self.path}: no such database file") from None
         except OSError as e:
@@ -203,9 +176,9 @@ class Database:
             raise _fail("header checksum mismatch; the file is corrupt", self.path)
         hb = _Buf(hbytes, hn, self.path)
         h = hb.table(hb.read("I", 0, "header root offset"), HEADER_FIELDS, "Header")
-        for name, kind in HEADER_FIELDS:
+        for name, _kind in HEADER_FIELDS:
             if h[name] is None:
-                h[name] = "" if kind == "str" else HEADER_DEFAULTS.get(name, 0)
+                h[name] = HEADER_DEFAULTS[name]
         self.header = h
         self._fields = f
         self._validate_header()
@@ -332,6 +305,14 @@ class Database:
         return KsParams(float(f"{h['d_th']:.7g}"), int(h["gamma"]), float(f"{h['ratio']:.7g}"))
 
     @property
+    def feature_options(self):
+        """The stored preprocessing and feature settings as :class:`~ksapr.runtime.features.FeatureOptions`."""
+        from ksapr.runtime.features import FeatureOptions
+
+        h = self.header
+        return FeatureOptions.from_params(h["resize"], h["crop"], h["feature_detector"], h["feature_params_json"])
+
+    @property
     def image_size(self) -> tuple[int, int]:
         return int(self.header["image_width"]), int(self.header["image_height"])
 
@@ -424,6 +405,32 @@ class Database:
             self.image(i)
             if self.has_features:
                 self.features(i)
+
+    def describe(self) -> DatabaseInfo:
+        """Check every checksum and blob (:meth:`verify`), then describe the file."""
+        self.verify()
+        m = self.metadata
+        sec = self.section_bytes()
+        return DatabaseInfo(
+            file=str(self.path),
+            n_images=self.n,
+            image_size=list(self.image_size),
+            encoding=self.encoding,
+            features=m["feature_detector"] or None,
+            n_keypoints_total=self.n_keypoints(),
+            image_bytes=sec["image_bytes"],
+            feature_bytes=sec["feature_bytes"],
+            file_bytes=self.file_bytes,
+            params={"d_th": self.params.d_th, "gamma": self.params.gamma, "ratio": self.params.ratio},
+            pose_frame=m["pose_frame"],
+            camera_axes=m["camera_axes"],
+            scene=m["scene"],
+            source_layout=m["source_layout"],
+            missing_images=m["extra"].get("missing_images"),
+            calibration=m["calibration"],
+            tool_version=m["tool_version"],
+            format_version=m["format_version"],
+        )
 
     def close(self):
         try:

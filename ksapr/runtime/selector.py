@@ -17,17 +17,20 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import KW_ONLY, asdict, dataclass, field
+from enum import Enum
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ksapr.errors import ConventionMismatchError, KsaprError
+from ksapr.errors import KsaprError
+from ksapr.params import DEFAULT_PARAMS
 from ksapr.posefile import PoseSet
 from ksapr.runtime.apr import OnnxApr, PoseFileApr
-from ksapr.runtime.database import open_database
-from ksapr.runtime.features import FeatureExtractor, FeatureOptions, preprocess
+from ksapr.runtime.conventions import check_conventions
+from ksapr.runtime.database import Database, open_database
+from ksapr.runtime.features import FeatureExtractor, preprocess
 from ksapr.runtime.matching import BFMatcher, GemmMatcher
 from ksapr.runtime.retrieval import PoseRetriever, RetrievalOptions
 
@@ -42,8 +45,37 @@ STAGES = (
     "match",
     "total",
 )
-REASONS = ("keyframe", "no_candidate", "few_matches", "invalid_pose", "bad_image")
-MODES = ("paper", "fast")
+
+
+class _StrEnum(str, Enum):
+    """A string enum that prints, formats and serialises as its value (``"fast"``, not ``Mode.FAST``)."""
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
+
+
+class Mode(_StrEnum):
+    """How a frame is verified (decisions are identical; see the module docstring)."""
+
+    PAPER = "paper"
+    FAST = "fast"
+
+
+class Reason(_StrEnum):
+    """Why a frame is, or is not, a keyframe."""
+
+    KEYFRAME = "keyframe"  # good matches >= gamma
+    NO_CANDIDATE = "no_candidate"  # no database image within d_th of the predicted position
+    FEW_MATCHES = "few_matches"  # a candidate, but fewer than gamma good matches
+    INVALID_POSE = "invalid_pose"  # the APR output is not a finite pose with a normalisable quaternion
+    BAD_IMAGE = "bad_image"  # the frame could not be read or is not an image
+
+
+REASONS = tuple(r.value for r in Reason)
+MODES = tuple(m.value for m in Mode)
 
 #: (onnxruntime intra-op threads, OpenCV threads) for a budget of N threads, per mode.  Measured with
 #: benchmarks/bench_runtime.py, every split of 2 cores (see README): in ``fast`` the APR and the query
@@ -56,14 +88,18 @@ THREAD_SPLITS = {
 
 @dataclass(frozen=True)
 class SelectorOptions:
-    """What to run.  ``d_th`` / ``gamma`` / ``ratio`` default to the values stored in the database."""
+    """What to run.  ``d_th`` / ``gamma`` / ``ratio`` default to the values stored in the database.
 
-    database: str | os.PathLike
+    ``database`` is a ``.ksdb`` path or an open :class:`~ksapr.runtime.database.Database` (shared,
+    not closed by the selector).  Every other option is keyword-only."""
+
+    database: str | os.PathLike | Database
+    _: KW_ONLY
     model: str | os.PathLike | None = None  # exported ONNX APR
     # A pose file of predictions.  Alone: the APR source.  With ``model``: the model still runs
     # (and is timed) on every frame, but these poses drive retrieval (benchmarking an untrained model).
     predictions: str | os.PathLike | PoseSet | None = None
-    mode: str = "fast"
+    mode: Mode | str = Mode.FAST
     d_th: float | None = None
     gamma: int | None = None
     ratio: float | None = None
@@ -76,17 +112,23 @@ class SelectorOptions:
     def __post_init__(self):
         if self.mode not in MODES:
             raise KsaprError(f"unknown mode {self.mode!r}; choose paper or fast")
+        object.__setattr__(self, "mode", Mode(self.mode))
         if self.model is None and self.predictions is None:
             raise KsaprError("give an APR source: a model (--model) or predictions (--pred)")
-        if self.threads < 1:
-            raise KsaprError(f"threads must be >= 1, got {self.threads}")
+        if not 1 <= self.threads <= 256:
+            raise KsaprError(f"threads must be in 1..256, got {self.threads}")
+        for k in ("ort_threads", "cv_threads"):
+            v = getattr(self, k)
+            if v is not None and not 1 <= v <= 256:
+                raise KsaprError(f"{k} must be in 1..256, got {v}")
+        DEFAULT_PARAMS.override(self.d_th, self.gamma, self.ratio)  # overrides are range-checked here
 
 
 @dataclass
 class FrameResult:
     name: str
     keyframe: bool
-    reason: str  # one of REASONS
+    reason: Reason
     t: list[float] | None = None  # predicted position (camera-to-world)
     q: list[float] | None = None  # predicted unit quaternion (qw, qx, qy, qz)
     db_index: int = -1
@@ -96,7 +138,9 @@ class FrameResult:
     error: str | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["reason"] = str(self.reason)
+        return d
 
 
 def _now() -> float:
@@ -104,15 +148,18 @@ def _now() -> float:
 
 
 class KeyframeSelector:
-    """Runs KS-APR frame by frame.  Use as a context manager, or call :meth:`close`."""
+    """Runs KS-APR frame by frame.  Use as a context manager, or call :meth:`close`.
+
+    Public API: :meth:`process` (a decoded frame), :meth:`process_file` (an image file),
+    :meth:`close`; attributes ``d_th``, ``gamma``, ``ratio`` (in force), ``feature_options``,
+    ``ort_threads``, ``cv_threads``, ``db`` (the open database)."""
 
     def __init__(self, options: SelectorOptions):
         self.options = o = options
-        self.db = open_database(o.database)
-        p = self.db.params
-        self.d_th = o.d_th if o.d_th is not None else p.d_th
-        self.gamma = o.gamma if o.gamma is not None else p.gamma
-        self.ratio = o.ratio if o.ratio is not None else p.ratio
+        self._owns_db = not isinstance(o.database, Database)
+        self.db = open_database(o.database) if self._owns_db else o.database
+        self.params = self.db.params.override(o.d_th, o.gamma, o.ratio)
+        self.d_th, self.gamma, self.ratio = self.params.d_th, self.params.gamma, self.params.ratio
         ort_t, cv_t = THREAD_SPLITS[o.mode](o.threads)
         self.ort_threads = o.ort_threads or ort_t
         self.cv_threads = o.cv_threads or cv_t
@@ -120,40 +167,23 @@ class KeyframeSelector:
         self.retriever = PoseRetriever(
             self.db.positions, self.db.rotations, RetrievalOptions(self.d_th, o.quat_distance)
         )
-        h = self.db.header
-        self.features = FeatureOptions.from_params(
-            h["resize"], h["crop"], h["feature_detector"], h["feature_params_json"]
-        )
-        self._query_sift = FeatureExtractor(self.features)
-        self._db_sift = FeatureExtractor(self.features)
+        self.feature_options = self.db.feature_options
+        self._query_sift = FeatureExtractor(self.feature_options)
+        self._db_sift = FeatureExtractor(self.feature_options)
         self.replay = PoseFileApr(o.predictions) if o.predictions is not None else None
         if o.model is not None:
             self.apr = OnnxApr(o.model, self.ort_threads)
             if self.replay is None:
-                self._check_conventions()
+                check_conventions(
+                    self.apr.info.conventions(), self.db.metadata, allow_mismatch=o.allow_convention_mismatch
+                )
         else:
             self.apr = self.replay
-        self.use_db_features = o.mode == "fast" and self.db.has_features
+        self.use_db_features = o.mode == Mode.FAST and self.db.has_features
         # The match runs after the APR and the query SIFT are done: it may use the whole budget.
-        self.matcher = BFMatcher() if o.mode == "paper" else GemmMatcher(o.threads)
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="ksapr-sift") if o.mode == "fast" else None
+        self.matcher = BFMatcher() if o.mode == Mode.PAPER else GemmMatcher(o.threads)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="ksapr-sift") if o.mode == Mode.FAST else None
         self.matcher.count(np.zeros((2, 128), np.uint8), np.ones((2, 128), np.uint8), 0.7)  # warm-up
-
-    # -- setup ------------------------------------------------------------------------------------
-    def _check_conventions(self):
-        info, meta = self.apr.info, self.db.metadata
-        bad = []
-        for key, model_v, db_v in (
-            ("pose frame", info.pose_frame, meta["pose_frame"]),
-            ("camera axes", info.camera_axes, meta["camera_axes"]),
-        ):
-            if model_v and db_v and model_v != db_v:
-                bad.append(f"{key}: model {model_v!r} vs database {db_v!r}")
-        if bad and not self.options.allow_convention_mismatch:
-            raise ConventionMismatchError(
-                "model and database disagree (" + "; ".join(bad) + "); re-export one of them in the other's "
-                "frame, or pass --allow-convention-mismatch if you know they agree"
-            )
 
     # -- per frame --------------------------------------------------------------------------------
     def _query_features(self, src, tm: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -162,7 +192,7 @@ class KeyframeSelector:
         bgr = src if isinstance(src, np.ndarray) else cv2.imread(str(src), cv2.IMREAD_COLOR)
         if bgr is None:
             raise KsaprError(f"{src}: cannot read image")
-        gray = preprocess(bgr, self.features)
+        gray = preprocess(bgr, self.feature_options)
         t1 = _now()
         kp, de = self._query_sift(gray)
         tm["feature_preprocess"] = 1e3 * (t1 - t0)
@@ -184,7 +214,7 @@ class KeyframeSelector:
         return out if self.replay is None else self.replay.predict(name)
 
     def process_file(self, path: str | os.PathLike, name: str | None = None) -> FrameResult:
-        """Decode an image file, then :meth:`process`; an unreadable file gives ``bad_image``.
+        """Decode an image file, then run the frame; an unreadable file gives ``bad_image``.
 
         With an ONNX APR the file is decoded twice, each for its consumer: at a reduced JPEG scale
         for the APR (``decode``; see :func:`ksapr.runtime.apr.decode_for`) and at full resolution
@@ -200,37 +230,28 @@ class KeyframeSelector:
         img = self.apr.decode(path) if onnx else cv2.imread(str(path), cv2.IMREAD_COLOR)
         dt = 1e3 * (_now() - t0)
         if img is None:
+            if pending is not None:
+                pending[0].cancel()
             return FrameResult(
                 name,
                 False,
-                "bad_image",
+                Reason.BAD_IMAGE,
                 timings={"decode": dt, "total": dt},
                 error=f"{path}: cannot read image (missing, empty or not an image)",
             )
-        return self.process(
-            img, name, _t0=t0, _decode_ms=dt, _pending=pending, _features_from=str(path) if onnx else None
-        )
+        return self._guarded(img, name, t0, {"decode": dt}, pending, str(path) if onnx else None)
 
-    def process(
-        self,
-        image: np.ndarray,
-        name: str,
-        _t0: float | None = None,
-        _decode_ms: float | None = None,
-        _pending=None,
-        _features_from=None,
-    ) -> FrameResult:
-        """One frame (uint8 BGR or gray image).  Never raises on bad frame data."""
-        t0 = _t0 if _t0 is not None else _now()
+    def process(self, image: np.ndarray, name: str) -> FrameResult:
+        """One decoded frame (uint8 BGR or gray image).  Never raises on bad frame data."""
+        return self._guarded(image, name, _now(), {}, None, None)
+
+    def _guarded(self, image, name: str, t0: float, tm: dict, pending, features_from) -> FrameResult:
         if cv2.getNumThreads() != self.cv_threads:
             cv2.setNumThreads(self.cv_threads)  # process-global; selectors with other splits may share it
-        tm: dict[str, float] = {}
-        if _decode_ms is not None:
-            tm["decode"] = _decode_ms
         try:
-            r = self._run(image, name, tm, _pending, _features_from)
+            r = self._run(image, name, tm, pending, features_from)
         except Exception as e:  # one bad frame must not stop the loop
-            r = FrameResult(name, False, "bad_image", error=f"{type(e).__name__}: {e}")
+            r = FrameResult(name, False, Reason.BAD_IMAGE, error=f"{type(e).__name__}: {e}")
         r.timings = tm
         tm["total"] = 1e3 * (_now() - t0)
         return r
@@ -244,7 +265,7 @@ class KeyframeSelector:
             or image.shape[1] < 8
         ):
             desc = getattr(image, "shape", type(image).__name__)
-            return FrameResult(name, False, "bad_image", error=f"expected a uint8 image, got {desc}")
+            return FrameResult(name, False, Reason.BAD_IMAGE, error=f"expected a uint8 image, got {desc}")
         if pending is not None:
             fut, ftm = pending
         elif self._pool is not None and not isinstance(self.apr, PoseFileApr):
@@ -254,9 +275,11 @@ class KeyframeSelector:
             fut = None
         out = np.asarray(self._predict(image, name, tm), dtype=np.float64).reshape(-1)
         if out.shape != (7,) or not np.all(np.isfinite(out)) or np.linalg.norm(out[3:]) < 1e-12:
-            return FrameResult(name, False, "invalid_pose", error=f"APR output {out.tolist()[:7]} is not a valid pose")
+            return FrameResult(
+                name, False, Reason.INVALID_POSE, error=f"APR output {out.tolist()[:7]} is not a valid pose"
+            )
         t, q = out[:3], out[3:] / np.linalg.norm(out[3:])
-        res = FrameResult(name, False, "no_candidate", t.tolist(), q.tolist())
+        res = FrameResult(name, False, Reason.NO_CANDIDATE, t.tolist(), q.tolist())
         t1 = _now()
         j = self.retriever.query(t, q)
         tm["retrieve"] = 1e3 * (_now() - t1)
@@ -274,7 +297,7 @@ class KeyframeSelector:
         res.matches = self.matcher.count(q_desc, db_desc, self.ratio, key=j)  # key: reuse the DB side
         tm["match"] = 1e3 * (_now() - t2)
         res.keyframe = res.matches >= self.gamma
-        res.reason = "keyframe" if res.keyframe else "few_matches"
+        res.reason = Reason.KEYFRAME if res.keyframe else Reason.FEW_MATCHES
         return res
 
     def _db_descriptors(self, j: int, tm: dict) -> np.ndarray:
@@ -289,7 +312,8 @@ class KeyframeSelector:
     def close(self):
         if self._pool is not None:
             self._pool.shutdown(wait=True)
-        self.db.close()
+        if self._owns_db:
+            self.db.close()
 
     def __enter__(self):
         return self

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -29,21 +30,44 @@ def timing_stats(results: list[FrameResult], stages=STAGES, percentiles=(90,), s
     return {s: d for s, d in out.items() if d}
 
 
-def summarize(results: list[FrameResult], gt: PoseSet | None = None) -> dict:
+@dataclass
+class RunSummary:
+    """What a run did: counts per reason, stage timings, and (with ground truth) the paper's table
+    for all frames and for the keyframes (:class:`ksapr.metrics.Accuracy` as dicts)."""
+
+    n_frames: int
+    keyframe_ratio: float
+    reasons: dict[str, int]
+    timings_ms: dict[str, dict]
+    all: dict | None = None
+    kept: dict | None = None
+    not_scored: int | None = None  # frames without a valid pose or without ground truth
+    mode: str | None = None
+    d_th: float | None = None
+    gamma: int | None = None
+    ratio: float | None = None
+    interrupted: bool = False
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        if self.not_scored is None:
+            d.pop("not_scored")
+        return d
+
+
+def summarize(results: list[FrameResult], gt: PoseSet | None = None) -> RunSummary:
     n = len(results)
-    reasons = Counter(r.reason for r in results)
-    d = {
-        "n_frames": n,
-        "keyframe_ratio": (reasons["keyframe"] / n) if n else float("nan"),
-        "reasons": {k: reasons.get(k, 0) for k in REASONS},
-        "timings_ms": timing_stats(results),
-        "all": None,
-        "kept": None,
-    }
+    reasons = Counter(str(r.reason) for r in results)
+    s = RunSummary(
+        n_frames=n,
+        keyframe_ratio=(reasons["keyframe"] / n) if n else float("nan"),
+        reasons={k: reasons.get(k, 0) for k in REASONS},
+        timings_ms=timing_stats(results),
+    )
     if gt is not None:
         gi = gt.index()
         scored = [r for r in results if r.t is not None and r.name in gi]
-        d["not_scored"] = n - len(scored)  # no valid pose or no ground truth
+        s.not_scored = n - len(scored)
 
         def acc(rs):
             if not rs:
@@ -51,6 +75,6 @@ def summarize(results: list[FrameResult], gt: PoseSet | None = None) -> dict:
             idx = [gi[r.name] for r in rs]
             return accuracy(np.array([r.t for r in rs]), np.array([r.q for r in rs]), gt.t[idx], gt.q[idx]).to_dict()
 
-        d["all"] = acc(scored)
-        d["kept"] = acc([r for r in scored if r.keyframe])
-    return d
+        s.all = acc(scored)
+        s.kept = acc([r for r in scored if r.keyframe])
+    return s

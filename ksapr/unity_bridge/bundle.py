@@ -14,7 +14,7 @@ import os
 import re
 import shutil
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -24,6 +24,7 @@ from ksapr import __version__
 from ksapr.errors import BundleError, KsaprError
 from ksapr.io import atomic_dir, atomic_path
 from ksapr.io import sha256_file as sha256
+from ksapr.runtime.conventions import check_conventions
 
 HERE = Path(__file__).parent
 TEMPLATES = HERE / "templates"
@@ -55,6 +56,31 @@ class BundleReport:
     unity_compatible: bool
     problems: list
     zip_path: Path | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "out": str(self.out),
+            "scene": self.scene,
+            "files": self.files,
+            "unity_compatible": self.unity_compatible,
+            "problems": self.problems,
+            "zip": str(self.zip_path) if self.zip_path else None,
+        }
+
+
+@dataclass
+class BundleVerification:
+    """``ksapr-export unity --verify``: every file matched its manifest entry and the model ran."""
+
+    bundle: str
+    scene: str
+    files: int
+    unity_compatible: bool
+    model_pose_on_image0: list[float]
+    retrieved_for_it: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
 def _model_and_db(model: str, db_path: str):
@@ -134,15 +160,7 @@ def build_bundle(
 ) -> BundleReport:
     apr, db, lint = _model_and_db(model, db_path)
     info, meta = apr.info, db.metadata
-    for key, mv, dv in (
-        ("pose frame", info.pose_frame, meta["pose_frame"]),
-        ("camera axes", info.camera_axes, meta["camera_axes"]),
-    ):
-        if mv and dv and mv != dv and not allow_convention_mismatch:
-            raise BundleError(
-                f"model and database disagree on {key}: {mv!r} vs {dv!r} "
-                "(--allow-convention-mismatch if you know they agree)"
-            )
+    check_conventions(info.conventions(), meta, allow_mismatch=allow_convention_mismatch, warn=warn)
     if not lint.ok:
         warn(
             "WARNING: the model fails the Unity Sentis lint — "
@@ -193,7 +211,7 @@ def build_bundle(
     return BundleReport(out, scene, files, lint.ok, lint.problems, zip_path)
 
 
-def verify_bundle(path: str) -> dict:
+def verify_bundle(path: str) -> BundleVerification:
     """Re-hash every file, open the database, run the model on one stored image through the reference
     runtime and check manifest ↔ files; :class:`BundleError` lists every mismatch."""
     root = Path(path)
@@ -240,14 +258,9 @@ def verify_bundle(path: str) -> dict:
     db.close()
     if bad:
         raise BundleError(f"{root}: " + "; ".join(bad))
-    return {
-        "bundle": str(root),
-        "scene": man["scene"],
-        "files": len(man["files"]),
-        "unity_compatible": man["unity"]["compatible"],
-        "model_pose_on_image0": pose[0].tolist(),
-        "retrieved_for_it": int(j),
-    }
+    return BundleVerification(
+        str(root), man["scene"], len(man["files"]), man["unity"]["compatible"], pose[0].tolist(), int(j)
+    )
 
 
 def bundle_readme(scene: str, v: dict, lint) -> str:

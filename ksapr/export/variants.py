@@ -1,0 +1,119 @@
+"""Variants of a verified fp32 export: int8 (static QDQ or dynamic), fp16, ORT format."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from ksapr.errors import ModelExportError
+from ksapr.export.report import VariantRow
+from ksapr.export.unity_lint import lint_model
+from ksapr.export.verify import deviation, session
+from ksapr.runtime.apr import PreprocessRule
+from ksapr.timing import interleaved_ms
+
+
+def variant_row(name, path, final, x, ref, threads: int, runs: int, note: str, fp32_sess) -> VariantRow:
+    """Deviation from the fp32 ONNX output ``ref`` on inputs ``x``, latency timed interleaved with fp32."""
+    import onnx
+
+    sess = session(path, threads)
+    got = sess.run(["pose"], {"image": x})[0]
+    dt, dr = deviation(got, ref)
+    one = x[:1]
+    ms = interleaved_ms(
+        {"v": lambda: sess.run(["pose"], {"image": one}), "fp32": lambda: fp32_sess.run(["pose"], {"image": one})},
+        runs,
+    )
+    if path.endswith(".ort"):
+        return VariantRow(name, str(final), os.path.getsize(path), 0, 0, dt, dr, ms["v"], ms["fp32"], None, note)
+    m = onnx.load(path)
+    lint = lint_model(m)
+    if not lint.ok:
+        note += ("; " if note else "") + "not for Sentis: " + "; ".join(lint.problems)
+    return VariantRow(
+        name,
+        str(final),
+        os.path.getsize(path),
+        lint.opset,
+        len(m.graph.node),
+        dt,
+        dr,
+        ms["v"],
+        ms["fp32"],
+        lint.ok,
+        note,
+    )
+
+
+def quantize_int8(src: str, dst: str, rule: PreprocessRule, calib: list | None, tmp: str) -> str:
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_dynamic,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    pre = os.path.join(tmp, "pre.onnx")
+    try:
+        quant_pre_process(src, pre, skip_symbolic_shape=True)
+    except Exception:
+        shutil.copy(src, pre)
+    if calib:
+
+        class Reader(CalibrationDataReader):
+            def __init__(self):
+                self.it = iter([{"image": rule.apply(im)} for im in calib])
+
+            def get_next(self):
+                return next(self.it, None)
+
+        quantize_static(
+            pre,
+            dst,
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+        )
+        return f"static QDQ, {len(calib)} calibration images"
+    quantize_dynamic(pre, dst, weight_type=QuantType.QInt8)
+    return "dynamic (no calibration images)"
+
+
+def to_fp16(src: str, dst: str) -> None:
+    import onnx
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    onnx.save(convert_float_to_float16(onnx.load(src), keep_io_types=True), dst)
+
+
+def to_ort_format(src: str, tmp: str) -> tuple[str, str]:
+    """(path of the ORT-format model, onnxruntime's mobile-usability verdict)."""
+    d = os.path.join(tmp, "ort")
+    os.makedirs(d, exist_ok=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "onnxruntime.tools.convert_onnx_models_to_ort", src, "--output_dir", d],
+        capture_output=True,
+        text=True,
+    )
+    outs = list(Path(d).glob("*.ort"))
+    if r.returncode != 0 or not outs:
+        raise ModelExportError(f"ORT-format conversion failed: {(r.stderr or r.stdout).strip().splitlines()[-1:]}")
+    u = subprocess.run(
+        [sys.executable, "-m", "onnxruntime.tools.check_onnx_model_mobile_usability", src],
+        capture_output=True,
+        text=True,
+    )
+    text = (u.stdout + u.stderr).strip().splitlines()
+    verdict = next(
+        (ln.split("INFO:")[-1].strip() for ln in reversed(text) if "recommend" in ln.lower() or "should" in ln.lower()),
+        text[-1] if text else "no verdict",
+    )
+    return str(outs[0]), verdict
