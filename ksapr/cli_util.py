@@ -6,7 +6,9 @@ import argparse
 import functools
 import json
 import math
+import signal
 import sys
+import threading
 
 from ksapr.errors import KsaprError
 
@@ -14,21 +16,48 @@ EXIT_USAGE = 2
 EXIT_INTERNAL = 1
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, delivered like Ctrl-C so every ``finally`` runs and finished results are kept."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def cli_entry(fn):
-    """Wrap a ``main(argv) -> int`` so user errors print one line (exit 2), never a traceback."""
+    """Wrap a ``main(argv) -> int`` so user errors print one line (exit 2), never a traceback.
+
+    SIGTERM is turned into :class:`Terminated` (a ``KeyboardInterrupt``): temporaries are removed and
+    loops that keep partial results (``ksapr-run``) keep them; the exit code is 143 (130 for Ctrl-C)."""
 
     @functools.wraps(fn)
     def wrapper(argv=None):
+        old = None
+        if threading.current_thread() is threading.main_thread():
+            old = signal.signal(signal.SIGTERM, _on_sigterm)
         try:
             return fn(argv) or 0
         except KsaprError as e:
             print(f"error: {e}", file=sys.stderr)
             return EXIT_USAGE
+        except Terminated:
+            print("terminated", file=sys.stderr)
+            return 143
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
         except BrokenPipeError:
             return 0
+        except OSError as e:  # disk full, permission changed under us …: one line, no traceback
+            where = f"{e.filename}: " if e.filename else ""
+            print(f"error: {where}{e.strerror or e}", file=sys.stderr)
+            return EXIT_USAGE
+        except MemoryError:
+            print("error: out of memory", file=sys.stderr)
+            return EXIT_INTERNAL
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGTERM, old)
 
     return wrapper
 

@@ -20,7 +20,7 @@ poses by image name — build the database in the frame your APR predicts in.
 
 from __future__ import annotations
 
-import json
+import io
 import os
 import re
 from dataclasses import dataclass, field
@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from ksapr.errors import DatasetError, PoseError
+from ksapr.io import TEXT_LIMIT, read_json_bounded, read_text_bounded
 from ksapr.params import KS_DEFAULTS, KsParams
-from ksapr.pose import matrix_to_pose, quat_conjugate
+from ksapr.pose import MAX_ABS_POSITION, matrix_to_pose, quat_conjugate
 from ksapr.posefile import PoseSet, parse_pose_lines, read_poses
 
 LAYOUTS = ("7scenes", "cambridge", "nerf", "posefile")
@@ -86,13 +87,13 @@ def _split_files(split: str, train: str, test: str) -> list[str]:
     return {"train": [train], "test": [test], "all": [train, test]}[split]
 
 
-def _read_7scenes(root: Path, split: str, strict: bool):
+def _read_7scenes(root: Path, split: str, strict: bool, allow_outside: bool = False):
     seqs: list[str] = []
     for fn in _split_files(split, "TrainSplit.txt", "TestSplit.txt"):
         p = root / fn
         if not p.is_file():
             raise DatasetError(f"{p}: split file missing (7-Scenes layout)")
-        for lineno, line in enumerate(p.read_text().splitlines(), 1):
+        for lineno, line in enumerate(_text(p, "split file").splitlines(), 1):
             line = line.strip()
             if not line:
                 continue
@@ -114,11 +115,10 @@ def _read_7scenes(root: Path, split: str, strict: bool):
                 missing.append(name)
                 continue
             try:
-                m = np.loadtxt(pose_file, dtype=np.float64)
+                m = np.loadtxt(io.StringIO(_text(pose_file, "pose file", 1 << 16)), dtype=np.float64)
             except ValueError as e:
                 raise DatasetError(f"{pose_file}: not a 4x4 matrix of numbers ({e})") from None
-            if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-                raise DatasetError(f"{pose_file}: expected a finite 4x4 camera-to-world matrix, got shape {m.shape}")
+            _check_matrix(m, str(pose_file))
             names.append(name)
             paths.append(img)
             mats.append(m)
@@ -134,13 +134,13 @@ def _read_7scenes(root: Path, split: str, strict: bool):
     )
 
 
-def _read_cambridge(root: Path, split: str, strict: bool):
+def _read_cambridge(root: Path, split: str, strict: bool, allow_outside: bool = False):
     names, paths, vals = [], [], []
     for fn in _split_files(split, "dataset_train.txt", "dataset_test.txt"):
         p = root / fn
         if not p.is_file():
             raise DatasetError(f"{p}: split file missing (Cambridge layout)")
-        lines = p.read_text().splitlines()
+        lines = _text(p, "split file").splitlines()
         body = parse_pose_lines(["" if i < 3 else ln for i, ln in enumerate(lines)], str(p))
         names += body.names
         vals.append((body.t, body.q))
@@ -148,7 +148,7 @@ def _read_cambridge(root: Path, split: str, strict: bool):
     q = np.concatenate([v[1] for v in vals]) if vals else np.zeros((0, 4))
     q = quat_conjugate(q)  # world-to-camera → camera-to-world
     paths = [root / n for n in names]
-    keep, missing = _existing(names, paths, strict, root)
+    keep, missing = _existing(names, paths, strict, root, allow_outside)
     return (
         [names[i] for i in keep],
         [paths[i] for i in keep],
@@ -160,9 +160,33 @@ def _read_cambridge(root: Path, split: str, strict: bool):
     )
 
 
-def _existing(names, paths, strict, root):
+def _check_matrix(m: np.ndarray, where: str) -> None:
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise DatasetError(f"{where}: expected a finite 4x4 camera-to-world matrix, got shape {m.shape}")
+    if np.abs(m[:3, 3]).max() > MAX_ABS_POSITION:
+        raise DatasetError(f"{where}: position beyond ±{MAX_ABS_POSITION:g} scene units; not a real pose")
+    if abs(np.linalg.det(m[:3, :3])) < 1e-6:
+        raise DatasetError(f"{where}: rotation part is singular; not a camera pose")
+
+
+def _text(p: Path, what: str, limit: int = TEXT_LIMIT) -> str:
+    return read_text_bounded(p, what, limit, error=DatasetError)
+
+
+def outside_root(rel: str) -> bool:
+    """True if a listed path (relative to its root) is absolute or climbs out with ``..``."""
+    n = os.path.normpath(rel)
+    return os.path.isabs(rel) or n == ".." or n.startswith(".." + os.sep) or n.startswith("../")
+
+
+def _existing(names, paths, strict, root, allow_outside: bool = False):
     keep, missing = [], []
     for i, p in enumerate(paths):
+        if not allow_outside and outside_root(os.path.relpath(p, root)):
+            raise DatasetError(
+                f"{root}: listed image {names[i]!r} lies outside the dataset folder; "
+                "pass --allow-outside-root if that is intended"
+            )
         if p.is_file():
             keep.append(i)
         elif strict:
@@ -172,7 +196,7 @@ def _existing(names, paths, strict, root):
     return np.asarray(keep, dtype=np.int64), missing
 
 
-def _read_nerf(root: Path, split: str, strict: bool):
+def _read_nerf(root: Path, split: str, strict: bool, allow_outside: bool = False):
     files = {s: root / f"transforms_{s}.json" for s in ("train", "test", "val")}
     if files["train"].is_file() and split != "all":
         chosen = [files[split]]
@@ -184,19 +208,19 @@ def _read_nerf(root: Path, split: str, strict: bool):
         raise DatasetError(f"{root}: no transforms.json")
     names, paths, mats = [], [], []
     for fn in chosen:
-        try:
-            meta = json.loads(fn.read_text())
-            frames = meta["frames"]
-        except (ValueError, KeyError, TypeError) as e:
-            raise DatasetError(f"{fn}: not a NeRF transforms file ({e.__class__.__name__}: {e})") from None
+        meta = read_json_bounded(fn, "NeRF transforms file", error=DatasetError)
+        frames = meta.get("frames") if isinstance(meta, dict) else None
+        if not isinstance(frames, list):
+            raise DatasetError(f"{fn}: not a NeRF transforms file ('frames' must be a list of frames)")
         for k, fr in enumerate(frames):
             try:
-                rel = str(fr["file_path"])
+                if not isinstance(fr, dict) or not isinstance(fr["file_path"], str):
+                    raise TypeError("frame must be an object with a string file_path")
+                rel = fr["file_path"]
                 m = np.asarray(fr["transform_matrix"], dtype=np.float64)
-            except (KeyError, TypeError, ValueError) as e:
+            except (KeyError, TypeError, ValueError, OverflowError) as e:
                 raise DatasetError(f"{fn}: frames[{k}] lacks file_path / transform_matrix ({e})") from None
-            if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-                raise DatasetError(f"{fn}: frames[{k}].transform_matrix is not a finite 4x4 matrix")
+            _check_matrix(m, f"{fn}: frames[{k}].transform_matrix")
             rel = os.path.normpath(rel).replace(os.sep, "/")
             p = fn.parent / rel
             if not p.suffix:
@@ -208,7 +232,7 @@ def _read_nerf(root: Path, split: str, strict: bool):
             paths.append(p)
             mats.append(m)
     t, q = matrix_to_pose(np.array(mats).reshape(-1, 4, 4)) if mats else (np.zeros((0, 3)), np.zeros((0, 4)))
-    keep, missing = _existing(names, paths, strict, root)
+    keep, missing = _existing(names, paths, strict, root, allow_outside)
     kn = [names[i] for i in keep]
     return (
         kn,
@@ -221,12 +245,12 @@ def _read_nerf(root: Path, split: str, strict: bool):
     )
 
 
-def _read_posefile(root: Path, split: str, strict: bool, poses: str | None):
+def _read_posefile(root: Path, split: str, strict: bool, poses: str | None, allow_outside: bool = False):
     if poses is None:
         raise DatasetError("--layout posefile needs --poses FILE")
     ps = read_poses(poses)
     paths = [root / n for n in ps.names]
-    keep, missing = _existing(ps.names, paths, strict, root)
+    keep, missing = _existing(ps.names, paths, strict, root, allow_outside)
     sub = ps.subset(keep)
     return (
         sub.names,
@@ -246,7 +270,10 @@ def load_dataset(
     poses: str | None = None,
     strict: bool = False,
     allow_missing: bool = False,
+    allow_outside_root: bool = False,
 ) -> Dataset:
+    """Read a dataset folder.  Listed images outside ``root`` (``..``, absolute paths) are refused
+    unless ``allow_outside_root``; every text file is read bounded (:mod:`ksapr.io`)."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset folder does not exist")
@@ -258,10 +285,10 @@ def load_dataset(
         raise DatasetError(f"unknown layout {layout!r}; choose one of auto, {', '.join(LAYOUTS)}")
     try:
         if layout == "posefile":
-            out = _read_posefile(root, split, strict, poses)
+            out = _read_posefile(root, split, strict, poses, allow_outside_root)
         else:
             out = {"7scenes": _read_7scenes, "cambridge": _read_cambridge, "nerf": _read_nerf}[layout](
-                root, split, strict
+                root, split, strict, allow_outside_root
             )
     except PoseError as e:
         raise DatasetError(f"{root}: bad pose in dataset ({e})") from None

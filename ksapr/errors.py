@@ -41,3 +41,15 @@ class ConventionMismatchError(KsaprError):
 
 class BundleError(KsaprError):
     """A Unity bundle is inconsistent or cannot be written."""
+
+
+class ImageError(KsaprError):
+    """An image file cannot be read safely: not a regular file, too large, unknown or lying header."""
+
+
+class InputError(KsaprError):
+    """An input file is unreadable, not a regular file, too large, not UTF-8 or not valid JSON."""
+
+
+class OutputPathError(KsaprError):
+    """An output path cannot be written without destroying something the command did not create."""

@@ -1,28 +1,177 @@
-"""Small I/O helpers shared by every writer: atomic files and directories."""
+"""I/O shared by every reader and writer: bounded reads of inputs, guarded atomic outputs.
+
+Inputs: only regular files are read (a FIFO or device would block or never end; they are opened
+non-blocking), at most a stated number of bytes, text as UTF-8 with a leading BOM stripped.
+
+Outputs (the promise of every command): an existing output path is replaced only if it is a
+previous output *of the same kind* (:func:`check_output`); never a folder, device, FIFO or symlink,
+never one of the command's inputs.  Writes go to a temporary sibling named ``.NAME.ksapr-tmp.PID.*``
+and are renamed into place; a temp left by a killed run (its PID gone) is removed by the next write
+of the same output.  Outputs honour the umask.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
+import stat
 import tempfile
+import zipfile
+from collections.abc import Callable
 from pathlib import Path
+
+from ksapr.errors import InputError, KsaprError, OutputPathError
+
+TMP_TAG = ".ksapr-tmp"
+OLD_TAG = ".ksapr-old"
+TEXT_LIMIT = 512 * 1024 * 1024  # pose files, lists, JSON: far above any real one
+
+
+# -- inputs --------------------------------------------------------------------------------------
+def _kind_of(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):  # fmt: skip
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def read_bytes_bounded(path: str | os.PathLike, limit: int, what: str = "file", error=InputError) -> bytes:
+    """All bytes of a regular file of at most ``limit`` bytes, or ``error`` naming the file."""
+    p = str(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise error(f"{p}: no such {what}") from None
+    except IsADirectoryError:
+        raise error(f"{p}: is a folder, expected a {what}") from None
+    except OSError as e:
+        raise error(f"{p}: cannot open {what} ({e.strerror})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise error(f"{p}: is {_kind_of(st.st_mode)}, expected a regular {what} file")
+        if st.st_size > limit:
+            raise error(f"{p}: {st.st_size:,} bytes, more than the {limit:,} a {what} may have")
+        chunks, total = [], 0
+        while True:
+            b = os.read(fd, min(1 << 20, limit + 1 - total))
+            if not b:
+                break
+            chunks.append(b)
+            total += len(b)
+            if total > limit:  # grew while reading
+                raise error(f"{p}: more than the {limit:,} bytes a {what} may have")
+        return b"".join(chunks)
+    except OSError as e:
+        raise error(f"{p}: cannot read {what} ({e.strerror})") from None
+    finally:
+        os.close(fd)
+
+
+def read_text_bounded(
+    path: str | os.PathLike, what: str = "text file", limit: int = TEXT_LIMIT, error=InputError
+) -> str:
+    """A regular UTF-8 text file (BOM stripped) of at most ``limit`` bytes."""
+    data = read_bytes_bounded(path, limit, what, error)
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise error(f"{path}: not a UTF-8 {what} ({e.reason} at byte {e.start})") from None
+
+
+def read_json_bounded(
+    path: str | os.PathLike, what: str = "JSON file", limit: int = 64 * 1024 * 1024, error=InputError
+):
+    text = read_text_bounded(path, what, limit, error)
+    try:
+        return json.loads(text)
+    except ValueError as e:
+        raise error(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise error(f"{path}: JSON nested too deeply") from None
+
+
+# -- outputs -------------------------------------------------------------------------------------
+def _umask() -> int:
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
+
+
+UMASK = _umask()
+
+
+def _apply_umask(p: Path, is_dir: bool) -> None:
+    os.chmod(p, (0o777 if is_dir else 0o666) & ~UMASK)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_stale_temps(path: str | os.PathLike) -> int:
+    """Remove temporaries of ``path`` left by runs that no longer exist; returns how many."""
+    path = Path(path)
+    n = 0
+    if not path.parent.is_dir():
+        return 0
+    for tag in (TMP_TAG, OLD_TAG):
+        for p in path.parent.glob(f".{path.name}{tag}.*"):
+            try:
+                pid = int(p.name[len(path.name) + len(tag) + 2 :].split(".", 1)[0])
+            except ValueError:
+                continue
+            if pid == os.getpid() or _pid_alive(pid):
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                with contextlib.suppress(OSError):
+                    p.unlink()
+            n += 1
+    return n
+
+
+def _prefix(path: Path, tag: str = TMP_TAG) -> str:
+    return f".{path.name}{tag}.{os.getpid()}."
+
+
+def _refuse_non_regular(path: Path) -> None:
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISREG(st.st_mode):
+        raise OutputPathError(f"{path}: exists and is {_kind_of(st.st_mode)}; ksapr will not replace it")
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = ""):
     """Yield a temporary path beside ``path``; on success rename it onto ``path``.
 
-    On any exception the temporary file (or directory) is removed and ``path`` is left as it was,
-    so an interrupted write never leaves a half-written output behind.
-    """
+    On any exception the temporary file is removed and ``path`` is left as it was, so an
+    interrupted write never leaves a half-written output behind.  ``path`` must not be a folder,
+    device, FIFO or symlink (checked again right before the rename)."""
     path = Path(path)
+    _refuse_non_regular(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp", dir=path.parent)
+    clean_stale_temps(path)
+    fd, tmp = tempfile.mkstemp(prefix=_prefix(path), suffix=suffix, dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
     try:
         yield tmp
+        _apply_umask(tmp, False)
+        _refuse_non_regular(path)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -43,14 +192,21 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike):
-    """Yield a temporary directory beside ``path``; on success it replaces ``path`` whole."""
+    """Yield a temporary directory beside ``path``; on success it replaces ``path`` whole
+    (``path`` must have passed :func:`check_output` as a folder output)."""
     path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        raise OutputPathError(f"{path}: exists and is not a folder; ksapr will not replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    clean_stale_temps(path)
+    tmp = Path(tempfile.mkdtemp(prefix=_prefix(path), dir=path.parent))
     try:
         yield tmp
+        for p in [tmp, *tmp.rglob("*")]:
+            if not p.is_symlink():
+                _apply_umask(p, p.is_dir())
         if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            old = Path(tempfile.mkdtemp(prefix=_prefix(path, OLD_TAG), dir=path.parent))
             os.replace(path, old / "x")
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)
@@ -70,3 +226,168 @@ def sha256_file(path: str | os.PathLike) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+# -- what counts as a previous output of a kind ----------------------------------------------------
+def _head(path: Path, n: int) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(n)
+
+
+def _is_ksdb(p: Path) -> bool:
+    return _head(p, 8)[4:8] == b"KSDB"
+
+
+def _is_onnx_of_ksapr(p: Path) -> bool:
+    if _head(p, 8)[4:8] == b"ORTM":  # ORT-format variant
+        return True
+    try:
+        import onnx
+
+        m = onnx.load(str(p), load_external_data=False)
+    except Exception:
+        return False
+    return any(e.key.startswith("ksapr.") for e in m.metadata_props)
+
+
+def _is_results_jsonl(p: Path) -> bool:
+    first = _head(p, 1 << 16).split(b"\n", 1)[0]
+    if not first.strip():
+        return p.stat().st_size == 0
+    try:
+        d = json.loads(first)
+    except ValueError:
+        return False
+    return isinstance(d, dict) and {"name", "reason", "keyframe"} <= set(d)
+
+
+def _is_posefile(p: Path) -> bool:
+    from ksapr.posefile import read_poses
+
+    try:
+        read_poses(p)
+    except KsaprError:
+        return False
+    return True
+
+
+def _is_bundle_zip(p: Path) -> bool:
+    try:
+        with zipfile.ZipFile(p) as z:
+            return any(
+                n.startswith("Assets/StreamingAssets/KSAPR/") and n.endswith("/manifest.json") for n in z.namelist()
+            )
+    except (zipfile.BadZipFile, OSError):
+        return False
+
+
+def _files_under(d: Path) -> set[str]:
+    return {q.relative_to(d).as_posix() for q in d.rglob("*") if not q.is_dir()}
+
+
+def _is_bundle_dir(d: Path) -> bool:
+    found = list(d.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
+    if len(found) != 1:
+        return False
+    try:
+        man = json.loads(found[0].read_text())
+        listed = set(man["files"]) | {found[0].relative_to(d).as_posix()}
+    except (ValueError, KeyError, TypeError, OSError):
+        return False
+    return "ksapr_version" in man and _files_under(d) <= listed
+
+
+def _is_bench_dir(d: Path) -> bool:
+    return all(
+        n in ("bench.json", "bench.md") or (n.startswith("sweep_") and n.endswith(".png")) for n in _files_under(d)
+    )
+
+
+def _is_demo_dir(d: Path) -> bool:
+    p = d / "summary.json"
+    try:
+        return p.is_file() and "apr_training" in json.loads(p.read_text())
+    except (ValueError, OSError):
+        return False
+
+
+#: kind → (is a folder, recogniser of a previous output of that kind, description)
+OUTPUT_KINDS: dict[str, tuple[bool, Callable[[Path], bool], str]] = {
+    "ksdb": (False, _is_ksdb, "a .ksdb database"),
+    "onnx": (False, _is_onnx_of_ksapr, "a model exported by ksapr"),
+    "jsonl": (False, _is_results_jsonl, "ksapr-run results (JSON lines)"),
+    "posefile": (False, _is_posefile, "a pose file"),
+    "zip": (False, _is_bundle_zip, "a zipped ksapr Unity bundle"),
+    "bundle": (True, _is_bundle_dir, "a ksapr Unity bundle (whose manifest lists every file in it)"),
+    "bench": (True, _is_bench_dir, "a ksapr-bench report folder"),
+    "demo": (True, _is_demo_dir, "a ksapr-demo output folder"),
+}
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_output(path: str | os.PathLike | None, kind: str, inputs=(), flag: str = "--out") -> Path | None:
+    """Refuse (:class:`OutputPathError`, before any work) an output that would destroy something.
+
+    ``path`` may not exist, or be a previous output of ``kind`` (an empty folder for folder
+    kinds); it may not be, contain or lie inside one of ``inputs``; its folder must be writable."""
+    if path is None:
+        return None
+    path = Path(path)
+    is_dir, recognise, desc = OUTPUT_KINDS[kind]
+    for src in inputs:
+        if src is None:
+            continue
+        src = Path(src)
+        if _same(path, src):
+            raise OutputPathError(f"{flag} {path}: is also an input of this command; choose another path")
+        if is_dir and src.exists() and path.exists() and str(src.resolve()).startswith(str(path.resolve()) + os.sep):
+            raise OutputPathError(f"{flag} {path}: holds an input of this command ({src}); choose another folder")
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        st = None
+    except OSError as e:
+        raise OutputPathError(f"{flag} {path}: cannot be examined ({e.strerror})") from None
+    if st is not None:
+        if stat.S_ISLNK(st.st_mode):
+            raise OutputPathError(f"{flag} {path}: is a symbolic link; ksapr will not replace it")
+        if is_dir and not stat.S_ISDIR(st.st_mode):
+            raise OutputPathError(
+                f"{flag} {path}: exists and is {_kind_of(st.st_mode)}, not a folder; choose another path"
+            )
+        if not is_dir and not stat.S_ISREG(st.st_mode):
+            raise OutputPathError(f"{flag} {path}: exists and is {_kind_of(st.st_mode)}; ksapr will not replace it")
+        empty_dir = is_dir and not any(path.iterdir())
+        try:
+            ours = empty_dir or recognise(path)
+        except OSError:
+            ours = False
+        if not ours:
+            raise OutputPathError(
+                f"{flag} {path}: exists and is not {desc}; ksapr replaces only its own outputs — "
+                "remove it or choose another path"
+            )
+    _check_writable(path, flag)
+    return path
+
+
+def _check_writable(path: Path, flag: str) -> None:
+    anc = path.parent
+    while not anc.exists():
+        if anc.is_symlink() or anc.parent == anc:
+            break
+        anc = anc.parent
+    if anc.exists() and not anc.is_dir():
+        raise OutputPathError(f"{flag} {path}: {anc} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=_prefix(path), dir=anc)
+    except OSError as e:
+        raise OutputPathError(f"{flag} {path}: cannot write in {anc} ({e.strerror})") from None
+    os.close(fd)
+    os.unlink(probe)

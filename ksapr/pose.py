@@ -21,6 +21,9 @@ from ksapr.errors import PoseError
 QUAT_ORDER = ("qw", "qx", "qy", "qz")
 #: A quaternion whose norm is below this is treated as zero (undefined rotation).
 ZERO_NORM = 1e-12
+#: Positions beyond this (scene units) are refused as input: no real scene is that large, and beyond
+#: float32's range a packed pose would silently become infinite.
+MAX_ABS_POSITION = 1e12
 
 
 def _as_array(x, last: int, what: str) -> np.ndarray:
@@ -35,7 +38,13 @@ def normalize_quat(q) -> np.ndarray:
     q = _as_array(q, 4, "quaternion")
     if not np.all(np.isfinite(q)):
         raise PoseError("quaternion has non-finite components (NaN or inf)")
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    with np.errstate(over="ignore", under="ignore"):
+        n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(n)) or np.any((n < 1e-150) & (n > 0)):
+        # Huge or tiny finite components: rescale first, so 1e200 stays a rotation (not zeros).
+        s = np.max(np.abs(q), axis=-1, keepdims=True)
+        q = q / np.where(s > 0, s, 1.0)
+        n = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(n < ZERO_NORM):
         raise PoseError("quaternion has zero norm; the rotation is undefined")
     return q / n

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from ksapr.errors import JoinError, PoseFileError
-from ksapr.io import atomic_write_text
-from ksapr.pose import ZERO_NORM
+from ksapr.io import atomic_write_text, read_text_bounded
+from ksapr.pose import MAX_ABS_POSITION, ZERO_NORM
 
 
 @dataclass
@@ -63,7 +63,15 @@ def parse_pose_lines(lines, source: str = "<string>") -> PoseSet:
             raise PoseFileError(f"{source}:{lineno}: a pose field is not a number: {line!r}") from None
         if not all(math.isfinite(x) for x in v):
             raise PoseFileError(f"{source}:{lineno}: non-finite value (NaN or inf) in pose")
+        if max(abs(x) for x in v[:3]) > MAX_ABS_POSITION:
+            raise PoseFileError(
+                f"{source}:{lineno}: position component beyond ±{MAX_ABS_POSITION:g} scene units; not a real pose"
+            )
         qn = math.sqrt(sum(x * x for x in v[3:]))
+        if not math.isfinite(qn) or 0 < qn < 1e-150:  # huge or tiny components: rescale, never zero them
+            s = max(abs(x) for x in v[3:])
+            v = v[:3] + [x / s for x in v[3:]]
+            qn = math.sqrt(sum(x * x for x in v[3:]))
         if qn < ZERO_NORM:
             raise PoseFileError(f"{source}:{lineno}: zero-norm quaternion; rotation undefined")
         name = parts[0]
@@ -79,16 +87,7 @@ def parse_pose_lines(lines, source: str = "<string>") -> PoseSet:
 def read_poses(path: str | os.PathLike) -> PoseSet:
     """Read a pose file; :class:`PoseFileError` names the file and line of any problem."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise PoseFileError(f"{path}: no such pose file") from None
-    except IsADirectoryError:
-        raise PoseFileError(f"{path}: is a directory, expected a pose file") from None
-    except UnicodeDecodeError as e:
-        raise PoseFileError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
-    except OSError as e:
-        raise PoseFileError(f"{path}: cannot read pose file ({e.strerror})") from None
+    text = read_text_bounded(path, "pose file", error=PoseFileError)  # regular file, bounded, BOM stripped
     return parse_pose_lines(text.splitlines(), str(path))
 
 

@@ -328,6 +328,9 @@ def main(argv=None) -> int:
             "ksapr-demo trains an APR and needs torch: pip install -c constraints.txt -e '.[export]'"
         ) from None
     out = Path(a.out)
+    from ksapr.io import check_output
+
+    check_output(out, "demo")  # an empty folder or a previous demo's; nothing else is overwritten
     s = run_demo(out, a.quick, a.seed, progress=not (a.json or a.quiet), log=(lambda m: None) if a.json else print)
     print(dumps(s) if a.json else format_summary(s, out))
     return 0

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import platform
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from ksapr import __version__
 from ksapr.errors import KsaprError
+from ksapr.imageio import read_image
 from ksapr.posefile import PoseSet, read_poses
 from ksapr.runtime.apr import OnnxApr
 from ksapr.runtime.database import open_database
@@ -83,6 +84,8 @@ class BenchReport:
     gemm_peak_gflops: float | None = None
     apr_share_of_peak: float | None = None
     sweep: dict | None = None
+    skipped_frames: int = 0  # unreadable frames, not timed
+    skipped_examples: dict = field(default_factory=dict)  # name → why (first five)
 
     def to_dict(self) -> dict:
         return {k: v for k, v in asdict(self).items() if v is not None or k == "decisions_agree"}
@@ -121,7 +124,7 @@ def _frames(o: BenchOptions, db):
         names = list(db.names)
     if o.image_root:
         root = Path(o.image_root)
-        return [(n, root / n, (lambda p=root / n: cv2.imread(str(p), cv2.IMREAD_COLOR))) for n in names]
+        return [(n, root / n, (lambda p=root / n: read_image(p))) for n in names]
     idx = {n: i for i, n in enumerate(db.names)}
     missing = [n for n in names if n not in idx]
     if missing:
@@ -177,25 +180,43 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
     results = {m: [] for m in o.modes}
     apr_alone = []
     order = (["apr"] if apr else []) + list(o.modes)
+    skipped: dict[str, str] = {}  # unreadable frames: not timed, counted and named in the report
     try:
         for k, (name, path, load) in enumerate(tqdm(frames, desc="ksapr-bench", unit="frame", disable=not o.progress)):
+            if name in skipped:
+                continue
             rot = order[k % len(order) :] + order[: k % len(order)]  # rotate who goes first
+            got: dict = {}
             for m in rot:
                 if m == "apr":
                     cv2.setNumThreads(o.threads)
                     t0 = time.perf_counter()
-                    img = apr.decode(path) if path is not None else load()
+                    try:
+                        img = apr.decode(path) if path is not None else load()
+                    except KsaprError as e:
+                        skipped[name] = str(e)
+                        break
                     apr.infer(apr.preprocess(img))
-                    dt = 1e3 * (time.perf_counter() - t0)
-                    if k >= o.warmup:
-                        apr_alone.append(dt)
+                    got["apr"] = 1e3 * (time.perf_counter() - t0)
                     continue
                 r = sels[m].process_file(path, name) if path is not None else _process_decoded(sels[m], load, name)
-                if k >= o.warmup:
-                    results[m].append(r)
+                if r.reason == "bad_image":
+                    skipped[name] = r.error or "bad image"
+                    break
+                got[m] = r
+            if name in skipped or k < o.warmup:
+                continue
+            if "apr" in got:
+                apr_alone.append(got["apr"])
+            for m in o.modes:
+                results[m].append(got[m])
     finally:
         for s in sels.values():
             s.close()
+    if not any(results.values()):
+        raise KsaprError(
+            f"no frame could be measured ({len(skipped)} unreadable, e.g. {next(iter(skipped.values()), '')})"
+        )
     stages, e2e, reasons, threads = {}, {}, {}, {}
     for m, rs in results.items():
         stages[m] = timing_stats(rs, STAGES, (90, 99), spread=True)
@@ -216,6 +237,8 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
         matcher=matcher_comparison(db, o.threads),
         env=env_info(o.threads),
         paper=PAPER,
+        skipped_frames=len(skipped),
+        skipped_examples=dict(list(skipped.items())[:5]),
     )
     if apr_alone:
         rep.apr_alone = stats(apr_alone, (90, 99), spread=True)

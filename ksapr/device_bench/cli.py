@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 from ksapr.cli_util import add_json, add_quiet, add_threads, cli_entry, dumps, make_parser
+from ksapr.io import check_output
 
 
 def parser():
@@ -34,6 +35,7 @@ def main(argv=None) -> int:
 
     a = parser().parse_args(argv)
     modes = ("paper", "fast") if a.mode == "both" else (a.mode,)
+    check_output(a.out, "bench", (a.db, a.model, a.pred))  # before the run: never clobber what is not ours
     o = BenchOptions(a.db, a.model, a.pred, a.image_root, a.frames, a.warmup, a.threads, modes, a.sweep,
                      progress=not (a.json or a.quiet))  # fmt: skip
     r = run_bench(o)

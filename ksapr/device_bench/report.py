@@ -75,6 +75,9 @@ def summary_lines(r) -> list[str]:
             f"{r['gemm_peak_gflops']:.1f} GFLOP/s float32 GEMM peak ({100 * r['apr_share_of_peak']:.0f}%)"
         )
         out.append("model variants (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in m["variants_ms"].items()))
+    if r.get("skipped_frames"):
+        ex = "; ".join(f"{k}: {v}" for k, v in list(r["skipped_examples"].items())[:2])
+        out.append(f"skipped {r['skipped_frames']} unreadable frame(s) ({ex})")
     e = r["env"]
     out.append(
         f"env: {e['cpu']}, {e['cores']} cores, threads {e['threads']}, onnxruntime {e['onnxruntime']}, "

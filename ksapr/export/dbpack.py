@@ -16,7 +16,10 @@ from tqdm import tqdm
 from ksapr.datasets import Dataset
 from ksapr.errors import DatasetError, KsaprError
 from ksapr.export.ksdb_writer import DatabaseContent, write_database
+from ksapr.imageio import read_image
+from ksapr.io import check_output
 from ksapr.params import DEFAULT_PARAMS, KsParams
+from ksapr.pose import MAX_ABS_POSITION
 from ksapr.runtime.database import decode_stored_image
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions, preprocess
 from ksapr.runtime.matching import count_good_matches_gemm
@@ -137,9 +140,10 @@ def _process(job):
     """Worker: one image file → (encoded bytes, keypoints, descriptors) (features None if not wanted)."""
     global _EXTRACTOR
     path, opts, want_features = job
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{path}: cannot read image (missing, empty or not an image)")
+    try:
+        img = read_image(path)  # bounded, header-checked before decoding
+    except KsaprError as e:
+        raise DatasetError(str(e)) from None
     gray = preprocess(img, opts.features)
     blob = encode_image(gray, opts.encoding, opts.quality)
     if not want_features:
@@ -198,16 +202,51 @@ def calibrate_gamma(
     return GammaCalibration(len(counts), int(counts.max()), d_th, ratio, seed, max=int(counts.max()), **p)
 
 
+def die_with_parent() -> None:
+    """Worker initializer: the worker gets SIGKILL when its parent dies (Linux ``PR_SET_PDEATHSIG``),
+    so a killed ``ksapr-export db --workers N`` leaves no orphan blocked on its queue forever."""
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # not Linux: the executor's own shutdown has to do
+        return
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def check_poses(ds: Dataset) -> None:
+    """Every pose finite, within :data:`ksapr.pose.MAX_ABS_POSITION` and with a unit quaternion,
+    before anything is packed (a float32 .ksdb would otherwise hold inf or garbage silently)."""
+    t, q = np.asarray(ds.poses.t, np.float64), np.asarray(ds.poses.q, np.float64)
+    bad_t = ~np.all(np.isfinite(t), axis=1) | (np.abs(t).max(axis=1, initial=0) > MAX_ABS_POSITION)
+    with np.errstate(invalid="ignore", over="ignore"):
+        bad_q = ~np.all(np.isfinite(q), axis=1) | (np.abs(np.linalg.norm(q, axis=1) - 1) > 1e-6)
+    bad = np.flatnonzero(bad_t | bad_q)
+    if len(bad):
+        i = int(bad[0])
+        raise DatasetError(
+            f"{ds.root}: {len(bad)} image(s) have an unusable pose (e.g. {ds.names[i]!r}: t {t[i].tolist()}, "
+            f"q {q[i].tolist()}); positions must be finite within ±{MAX_ABS_POSITION:g}, quaternions unit"
+        )
+
+
 def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> PackSummary:
     t0 = time.perf_counter()
     ks = opts.params(ds.defaults)  # validated before any image is read
+    check_output(out, "ksdb", [p for p in (ds.poses.source,) if p and Path(p).is_file()])
+    check_poses(ds)
+    if len(ds) == 0:
+        raise DatasetError(f"{ds.root}: no images to pack")
     want_features = opts.store_features or opts.calibrate
     jobs = [(p, opts, want_features) for p in ds.paths]
     results = []
     bar = tqdm(total=len(jobs), desc="packing", unit="img", disable=not opts.progress, leave=False)
     try:
         if opts.workers > 1:
-            with ProcessPoolExecutor(max_workers=opts.workers) as ex:
+            with ProcessPoolExecutor(max_workers=opts.workers, initializer=die_with_parent) as ex:
                 for r in ex.map(_process, jobs, chunksize=max(1, len(jobs) // (8 * opts.workers))):
                     results.append(r)
                     bar.update()

@@ -31,6 +31,7 @@ from ksapr.export.report import ExportReport, VariantRow
 from ksapr.export.unity_lint import lint_model
 from ksapr.export.variants import quantize_int8, to_fp16, to_ort_format, variant_row
 from ksapr.export.verify import check_parity, image_files, read_images, session, synthetic_images  # noqa: F401
+from ksapr.io import check_output
 from ksapr.runtime.apr import META_PREFIX
 from ksapr.timing import interleaved_ms
 
@@ -108,9 +109,16 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
         )
     if o.quantize not in (None, "int8"):
         raise ModelExportError(f"--quantize {o.quantize!r}: only int8 is supported")
+    out = Path(o.out)
+    inputs = [o.weights if o.weights != "random" else None, o.frame_stats]
+    check_output(out, "onnx", inputs)  # before any work: never clobber what is not ours
+    for flag, suffix in (("--quantize", ".int8.onnx"), ("--fp16", ".fp16.onnx")):
+        if o.quantize if flag == "--quantize" else o.fp16:
+            check_output(out.with_name(out.stem + suffix), "onnx", inputs, flag)
+    if o.ort:
+        check_output(out.with_suffix(".ort"), "onnx", inputs, "--ort")
     cm: CanonicalModel = build_canonical(o)
     model, meta, size, rule = cm
-    out = Path(o.out)
     parity_imgs = read_images(o.parity_images, 8) if o.parity_images else synthetic_images(4, o.seed)
     x = np.concatenate([rule.apply(im) for im in parity_imgs])
     with tempfile.TemporaryDirectory(prefix=".ksapr-export-", dir=out.parent if out.parent.exists() else None) as tmp:

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 
 from ksapr.datasets import IMAGE_EXTS
-from ksapr.errors import ModelExportError
+from ksapr.errors import KsaprError, ModelExportError
+from ksapr.imageio import read_image
 from ksapr.pose import rotation_error_deg
 
 PARITY_POS_REL = 1e-3  # position error allowed, relative to max(1, |position|)
@@ -32,10 +33,10 @@ def synthetic_images(n: int, seed: int = 0) -> list[np.ndarray]:
 def read_images(paths: list[str], limit: int) -> list[np.ndarray]:
     imgs = []
     for p in paths[:limit]:
-        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if im is None:
-            raise ModelExportError(f"{p}: cannot read image")
-        imgs.append(im)
+        try:
+            imgs.append(read_image(p))
+        except KsaprError as e:
+            raise ModelExportError(str(e)) from None
     return imgs
 
 

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from ksapr.errors import KsaprError, ModelExportError
+from ksapr.imageio import MAX_FILE_BYTES, check_image_bytes, decode_bytes, read_file_bounded
 from ksapr.posefile import PoseSet, read_poses
 
 META_PREFIX = "ksapr."
@@ -102,50 +103,25 @@ class PreprocessRule:
         return np.ascontiguousarray(rgb.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)
 
 
-_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 _REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
 
 
-def jpeg_size(path: str | os.PathLike) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's frame header, or None if the file is not a (readable) JPEG."""
-    try:
-        with open(path, "rb") as f:
-            b = f.read(1 << 18)
-    except OSError:
-        return None
-    if b[:2] != b"\xff\xd8":
-        return None
-    i = 2
-    while i + 9 < len(b):
-        if b[i] != 0xFF:
-            return None
-        marker = b[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in _SOF:
-            return int.from_bytes(b[i + 7 : i + 9], "big"), int.from_bytes(b[i + 5 : i + 7], "big")
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        i += 2 + int.from_bytes(b[i + 2 : i + 4], "big")
-    return None
-
-
-def decode_for(path: str | os.PathLike, rule: PreprocessRule) -> np.ndarray | None:
+def decode_for(path: str | os.PathLike, rule: PreprocessRule) -> np.ndarray:
     """Decode an image file for the APR: a JPEG is decoded at the smallest DCT scale (1/2, 1/4,
     1/8; libjpeg's scaled decoding) that still covers what ``rule`` needs, so a 1080×1920 photo
-    for a 224×224 model costs a quarter of a full decode.  Other formats decode in full."""
+    for a 224×224 model costs a quarter of a full decode.  Other formats decode in full.  The file
+    is read within :mod:`ksapr.imageio`'s limits (:class:`~ksapr.errors.ImageError` otherwise)."""
+    data = read_file_bounded(path, MAX_FILE_BYTES, "image")
+    fmt, w, h = check_image_bytes(data, str(path))
     flag = cv2.IMREAD_COLOR
-    wh = jpeg_size(path)
-    if wh is not None:
-        short, long_ = sorted(wh)
+    if fmt == "JPEG":
+        short, long_ = sorted((w, h))
         need_s, need_l = rule.needed_source_size()
         for k, f in _REDUCED:
             if short // k >= need_s and long_ // k >= need_l:
                 flag = f
                 break
-    return cv2.imread(str(path), flag)
+    return decode_bytes(data, flag, str(path))
 
 
 @dataclass
@@ -214,7 +190,7 @@ class OnnxApr:
     def preprocess(self, bgr: np.ndarray) -> np.ndarray:
         return self.info.preprocess.apply(bgr)
 
-    def decode(self, path: str | os.PathLike) -> np.ndarray | None:
+    def decode(self, path: str | os.PathLike) -> np.ndarray:
         """The APR's view of an image file (see :func:`decode_for`)."""
         return decode_for(path, self.info.preprocess)
 

@@ -8,8 +8,10 @@ import json
 import sys
 from pathlib import Path
 
-from ksapr.cli_util import accuracy_table, add_json, add_quiet, add_threads, cli_entry, dumps, make_parser
+from ksapr.cli_util import Terminated, accuracy_table, add_json, add_quiet, add_threads, cli_entry, dumps, make_parser
+from ksapr.datasets import outside_root
 from ksapr.errors import KsaprError
+from ksapr.io import check_output, read_text_bounded
 from ksapr.posefile import PoseSet, read_poses, write_poses
 from ksapr.runtime.evaluate import evaluate
 
@@ -118,16 +120,16 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--allow-convention-mismatch", action="store_true", help="run a model and database that disagree on frames"
     )
+    p.add_argument(
+        "--allow-outside-root", action="store_true", help="accept frame paths outside the image root / dataset folder"
+    )
     add_json(p, "the summary")
     add_quiet(p)
     return p
 
 
 def _read_list(path) -> list[str]:
-    try:
-        lines = Path(path).read_text().splitlines()
-    except OSError as e:
-        raise KsaprError(f"{path}: cannot read frame list ({e.strerror})") from None
+    lines = read_text_bounded(path, "frame list").splitlines()
     return [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
 
 
@@ -137,7 +139,7 @@ def _frames(a) -> tuple[list[tuple[str, Path]], PoseSet | None]:
     if a.dataset:
         from ksapr.datasets import load_dataset
 
-        ds = load_dataset(a.dataset, split=a.split)
+        ds = load_dataset(a.dataset, split=a.split, allow_outside_root=a.allow_outside_root)
         frames = list(zip(ds.names, ds.paths))
         gt = gt or ds.poses
     else:
@@ -156,6 +158,12 @@ def _frames(a) -> tuple[list[tuple[str, Path]], PoseSet | None]:
                 for p in root.rglob("*")
                 if p.suffix.lower() in IMAGE_EXTS and p.is_file()
             )
+        outside = [n for n in names if outside_root(n)]
+        if outside and not a.allow_outside_root:
+            raise KsaprError(
+                f"{len(outside)} frame name(s) lie outside --image-root (e.g. {outside[0]!r}); "
+                "pass --allow-outside-root if that is intended"
+            )
         frames = [(n, root / n) for n in names]
     if a.list:
         keep = set(_read_list(a.list))
@@ -170,10 +178,15 @@ def run_main(argv=None) -> int:
     from tqdm import tqdm
 
     from ksapr.io import atomic_path
-    from ksapr.runtime.selector import KeyframeSelector, SelectorOptions
+    from ksapr.runtime.selector import FrameResult, KeyframeSelector, Reason, SelectorOptions
     from ksapr.runtime.summary import summarize
 
     a = _run_parser().parse_args(argv)
+    inputs = (a.db, a.model, a.pred, a.gt, a.list)
+    check_output(a.out, "jsonl", inputs, "--out")  # before any work: never clobber what is not ours
+    check_output(a.kept, "posefile", (*inputs, a.out), "--kept")
+    if a.out and a.kept and Path(a.out).absolute() == Path(a.kept).absolute():
+        raise KsaprError("--out and --kept name the same file")
     frames, gt = _frames(a)
     opts = SelectorOptions(
         database=a.db,
@@ -188,7 +201,7 @@ def run_main(argv=None) -> int:
         allow_convention_mismatch=a.allow_convention_mismatch,
     )
     results = []
-    interrupted = False
+    interrupted = 0  # exit code of an interruption (130 Ctrl-C, 143 SIGTERM)
     with contextlib.ExitStack() as stack:
         sel = stack.enter_context(KeyframeSelector(opts))
         # The JSON lines go to a temp file renamed into place at the end — also after Ctrl-C.
@@ -196,24 +209,27 @@ def run_main(argv=None) -> int:
         fh = stack.enter_context(open(stack.enter_context(atomic_path(a.out)), "w")) if a.out else None
         try:
             for name, path in tqdm(frames, desc=f"ksapr-run {a.mode}", unit="frame", disable=a.quiet or a.json):
-                r = sel.process_file(path, name)
+                try:
+                    r = sel.process_file(path, name)
+                except Exception as e:  # process_file never raises on frame data; never lose the run to a bug
+                    r = FrameResult(name, False, Reason.BAD_IMAGE, error=f"internal: {type(e).__name__}: {e}")
                 results.append(r)
                 if fh:
                     fh.write(json.dumps(r.to_dict()) + "\n")
-        except KeyboardInterrupt:
-            interrupted = True  # keep what was written
+        except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: keep what was written
+            interrupted = 143 if isinstance(e, Terminated) else 130
     if a.kept:
         kept = [r for r in results if r.keyframe]
         write_poses(a.kept, PoseSet([r.name for r in kept], [r.t for r in kept], [r.q for r in kept], a.kept))
     summary = summarize(results, gt)
     summary.mode, summary.d_th, summary.gamma, summary.ratio = a.mode, sel.d_th, sel.gamma, sel.ratio
-    summary.interrupted = interrupted
+    summary.interrupted = bool(interrupted)
     s = summary.to_dict()
     if a.json:
         print(dumps(s))
     else:
         _print_run_summary(s)
-    return 130 if interrupted else 0
+    return interrupted
 
 
 def _print_run_summary(s: dict) -> None:

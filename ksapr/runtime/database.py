@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import itertools
 import json
-import mmap
+import mmap as _mmap
 import os
+import stat
 import struct
 import zlib
 from dataclasses import asdict, dataclass
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ksapr.errors import DatabaseFormatError
+from ksapr.errors import DatabaseFormatError, KsaprError
 from ksapr.params import KsParams
 from ksapr.schema import FILE_IDENTIFIER, FORMAT_VERSION
 from ksapr.schema import layout as _layout
@@ -35,14 +36,25 @@ DATABASE_FIELDS = [(f.name, f.kind) for f in _layout.DATABASE_FIELDS]
 
 
 def decode_stored_image(blob, encoding: str, size: tuple[int, int]) -> np.ndarray | None:
-    """Stored bytes → uint8 gray ``(height, width)``, or None if they do not decode to that size."""
+    """Stored bytes → uint8 gray ``(height, width)``, or None if they do not decode to that size.
+
+    The blob's own header is checked first (format and declared size), so a blob that claims
+    another size is never handed to the decoder."""
     import cv2
+
+    from ksapr.imageio import header_size
 
     w, h = size
     buf = np.frombuffer(blob, dtype=np.uint8)
     if encoding == "raw":
         return buf.reshape(h, w) if len(buf) == w * h else None
-    img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    hdr = header_size(bytes(blob[:65536]))
+    if hdr is None or hdr[0] != {"jpeg": "JPEG", "png": "PNG"}.get(encoding) or hdr[1:] != (w, h):
+        return None
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    except cv2.error:
+        return None
     return img if img is not None and img.shape == (h, w) else None
 
 
@@ -137,23 +149,62 @@ class DatabaseInfo:
         return asdict(self)
 
 
-class Database:
-    """An open ``.ksdb``.  Arrays are read-only views into the memory-mapped file."""
+#: Largest .ksdb read (a private copy is made at open; see :class:`Database`).
+MAX_FILE_BYTES = 8 * 1024**3
 
-    def __init__(self, path: str | os.PathLike):
+
+def _open_regular(path: Path):
+    """(fd, size) of a regular file opened read-only and non-blocking (a FIFO never hangs here)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise DatabaseFormatError(f"{path}: no such database file") from None
+    except IsADirectoryError:
+        raise DatabaseFormatError(f"{path}: is a folder, expected a .ksdb file") from None
+    except OSError as e:
+        raise DatabaseFormatError(f"{path}: cannot open ({e.strerror})") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise DatabaseFormatError(f"{path}: is not a regular file (a FIFO, device or socket); expected a .ksdb file")
+    return fd, st.st_size
+
+
+class Database:
+    """An open ``.ksdb``.  Arrays are read-only views into the database's bytes.
+
+    By default the file is read once into private memory at open (O(file size): about 25 ms for
+    the 41 MB demo database here), so a file truncated or rewritten while it is open can never
+    crash the process (with a shared memory map, a truncation is a SIGBUS) and every checksum
+    verified stays true.  ``mmap=True`` maps the file instead (O(1) open, for very large
+    databases); then the file must not be modified in place while open — ksapr's own writers
+    never do (they write a new file and rename it), and the size is re-checked before each read."""
+
+    def __init__(self, path: str | os.PathLike, mmap: bool = False):
         self.path = Path(path)
+        fd, size = _open_regular(self.path)
         try:
-            f = open(self.path, "rb")  # noqa: SIM115 (closed by the `with f` below)
-        except FileNotFoundError:
-            raise DatabaseFormatError(f"{self.path}: no such database file") from None
-        except OSError as e:
-            raise DatabaseFormatError(f"{self.path}: cannot open ({e.strerror})") from None
-        with f:
-            size = os.fstat(f.fileno()).st_size
             if size < 16:
                 raise _fail(f"file is {size} bytes; too small to be a .ksdb", self.path)
-            self._mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        self._buf = memoryview(self._mm)
+            if size > MAX_FILE_BYTES:
+                raise _fail(f"file is {size:,} bytes, more than the {MAX_FILE_BYTES:,} a .ksdb may have", self.path)
+            self._mapped = mmap
+            if mmap:
+                self._mm = _mmap.mmap(fd, 0, access=_mmap.ACCESS_READ)
+                self._fd = os.dup(fd)  # to re-check the size before each blob read
+            else:
+                self._mm = bytearray(size)
+                view, got = memoryview(self._mm), 0
+                while got < size:
+                    n = os.readv(fd, [view[got:]])
+                    if n <= 0:
+                        raise _fail(f"file shrank while being read ({got} of {size} bytes)", self.path)
+                    got += n
+                view.release()
+        finally:
+            os.close(fd)
+        self._fd = None
+        self._buf = memoryview(self._mm).toreadonly()
         self.file_bytes = size
         b = _Buf(self._buf, size, self.path)
         if bytes(self._buf[4:8]) != FILE_IDENTIFIER:
@@ -197,22 +248,38 @@ class Database:
 
     # -- low level ----------------------------------------------------------------------------
     def _validate_header(self):
+        """Every header value in range before anything uses it (a hostile header must not make the
+        reader or SIFT allocate without bound); errors name the field."""
         h = self.header
         if h["encoding"] not in ENCODINGS:
             raise _fail(f"unknown image encoding id {h['encoding']}", self.path)
-        if not (0 < h["image_width"] <= 16384 and 0 < h["image_height"] <= 16384):
+        if not (16 <= h["image_width"] <= 4096 and 16 <= h["image_height"] <= 4096):
             raise _fail(f"implausible image size {h['image_width']}x{h['image_height']}", self.path)
-        if h["feature_detector"]:
-            if h["keypoint_dtype"] not in KEYPOINT_DTYPES:
-                raise _fail(f"unknown keypoint dtype {h['keypoint_dtype']!r}", self.path)
-            if not 0 < h["descriptor_dim"] <= 4096:
-                raise _fail(f"implausible descriptor_dim {h['descriptor_dim']}", self.path)
         for k in ("calibration_json", "extra_json", "feature_params_json"):
             if h[k]:
                 try:
-                    json.loads(h[k])
-                except ValueError:
+                    v = json.loads(h[k])
+                except (ValueError, RecursionError):
                     raise _fail(f"header field {k} is not valid JSON", self.path) from None
+                if not isinstance(v, dict):
+                    raise _fail(f"header field {k} must be a JSON object, got {type(v).__name__}", self.path)
+        try:
+            fo = self.feature_options
+            KsParams(float(f"{h['d_th']:.7g}"), int(h["gamma"]), float(f"{h['ratio']:.7g}")).validate("header")
+        except KsaprError as e:
+            raise _fail(f"header: {e}", self.path) from None
+        if (h["image_width"], h["image_height"]) != (fo.crop, fo.crop):
+            raise _fail(
+                f"stored images are {h['image_width']}x{h['image_height']} but the header's crop is {fo.crop}",
+                self.path,
+            )
+        if h["feature_detector"]:
+            if h["keypoint_dtype"] not in KEYPOINT_DTYPES:
+                raise _fail(f"unknown keypoint dtype {h['keypoint_dtype']!r}", self.path)
+            if h["descriptor_dim"] != 128:
+                raise _fail(f"descriptor_dim {h['descriptor_dim']} is not SIFT's 128", self.path)
+            if h["max_features"] != fo.max_features:
+                raise _fail("header max_features disagrees with feature_params_json", self.path)
 
     def _vec(self, name: str) -> np.ndarray:
         spec = dict(DATABASE_FIELDS)[name]
@@ -349,6 +416,7 @@ class Database:
         """The stored (encoded) bytes of image ``i``, CRC-checked on first read."""
         i = self._index(i)
         self._blob_index()
+        self._check_unchanged()
         o = self._vec("image_offsets")
         a, b = int(o[i]), int(o[i + 1])
         start = self._fields["image_data"][0]
@@ -373,6 +441,7 @@ class Database:
             raise DatabaseFormatError(f"{self.path}: has no precomputed features; re-pack with --features sift")
         i = self._index(i)
         self._blob_index()
+        self._check_unchanged()
         fo = self._vec("feature_offsets")
         a, b = int(fo[i]), int(fo[i + 1])
         kd = self._kp_dtype
@@ -384,6 +453,10 @@ class Database:
                 raise _fail(f"features of image {i} checksum mismatch; the file is corrupt", self.path)
             self._feature_ok[i] = True
         return kp.view(kd.newbyteorder("<")).reshape(-1, 2), de.reshape(-1, dd)
+
+    def raw_bytes(self) -> memoryview:
+        """The whole file as read at open (read-only)."""
+        return self._buf
 
     def n_keypoints(self) -> int:
         if not self.has_features:
@@ -432,12 +505,21 @@ class Database:
             format_version=m["format_version"],
         )
 
+    def _check_unchanged(self):
+        """mmap mode: a file truncated under the map would SIGBUS on access; refuse instead."""
+        if self._mapped and os.fstat(self._fd).st_size < self.file_bytes:
+            raise _fail("file was truncated while open; re-open it", self.path)
+
     def close(self):
         try:
             self._buf.release()
-            self._mm.close()
+            if self._mapped:
+                self._mm.close()
         except BufferError:
-            pass  # views handed out still reference the map; it closes when they are gone
+            pass  # views handed out still reference the memory; it is freed when they are gone
+        if self._mapped and self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
     def __enter__(self):
         return self
@@ -449,5 +531,6 @@ class Database:
         return self.n
 
 
-def open_database(path: str | os.PathLike) -> Database:
-    return Database(path)
+def open_database(path: str | os.PathLike, mmap: bool = False) -> Database:
+    """Open and validate a ``.ksdb`` (see :class:`Database` for ``mmap``)."""
+    return Database(path, mmap=mmap)

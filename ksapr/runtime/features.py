@@ -8,6 +8,7 @@ both sides of a match see identical pixels.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -16,6 +17,18 @@ import numpy as np
 from ksapr.errors import KsaprError
 
 DETECTORS = ("sift",)
+#: (field, min, max): every FeatureOptions value is range-checked, whether it comes from a flag or a
+#: .ksdb header (a hostile header must not make SIFT allocate gigabytes).
+BOUNDS = (
+    ("resize", 16, 4096),
+    ("crop", 16, 4096),
+    ("max_features", 0, 1_000_000),
+    ("n_octave_layers", 1, 8),
+    ("contrast_threshold", 1e-6, 1.0),
+    ("edge_threshold", 1e-3, 1000.0),
+    ("sigma", 0.1, 10.0),
+)
+INTEGER_FIELDS = ("resize", "crop", "max_features", "n_octave_layers")
 
 
 @dataclass(frozen=True)
@@ -34,10 +47,15 @@ class FeatureOptions:
     def __post_init__(self):
         if self.detector not in DETECTORS:
             raise KsaprError(f"unknown feature detector {self.detector!r}; available: {', '.join(DETECTORS)}")
-        if not (0 < self.crop <= self.resize):
+        for name, lo, hi in BOUNDS:
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and lo <= v <= hi
+            if not ok or (name in INTEGER_FIELDS and v != int(v)):
+                raise KsaprError(
+                    f"feature option {name} must be {'an integer' if name in INTEGER_FIELDS else 'a number'} in [{lo:g}, {hi:g}], got {v!r}"
+                )
+        if not self.crop <= self.resize:
             raise KsaprError(f"crop ({self.crop}) must be in 1..resize ({self.resize})")
-        if self.max_features < 0:
-            raise KsaprError(f"max_features must be >= 0, got {self.max_features}")
 
     def detector_params(self) -> dict:
         d = asdict(self)
@@ -50,7 +68,14 @@ class FeatureOptions:
 
     @classmethod
     def from_params(cls, resize: int, crop: int, detector: str, params_json: str) -> FeatureOptions:
-        p = json.loads(params_json) if params_json else {}
+        try:
+            p = json.loads(params_json) if params_json else {}
+        except ValueError:
+            raise KsaprError(f"feature parameters are not valid JSON: {params_json[:80]!r}") from None
+        known = {f for f in cls.__dataclass_fields__ if f not in ("resize", "crop", "detector")}
+        if not isinstance(p, dict) or set(p) - known:
+            bad = sorted(set(p) - known) if isinstance(p, dict) else type(p).__name__
+            raise KsaprError(f"feature parameters must be an object with keys from {sorted(known)}, got {bad}")
         return cls(resize=resize, crop=crop, detector=detector or "sift", **p)
 
 

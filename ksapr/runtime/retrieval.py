@@ -64,7 +64,13 @@ def _check_db(positions, rotations) -> tuple[np.ndarray, np.ndarray]:
 def _unit(q: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(q)):
         raise PoseError("query quaternion has non-finite components")
-    n = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
+    with np.errstate(over="ignore", under="ignore"):
+        n = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
+    odd = ~np.isfinite(n) | ((n > 0) & (n < 1e-150))
+    if np.any(odd):  # huge or tiny finite components: rescale those rows first
+        q = q.copy()
+        q[odd] /= np.abs(q[odd]).max(axis=1, keepdims=True).clip(min=np.finfo(float).tiny)
+        n = np.sqrt((q * q).sum(1))
     if np.any(n < ZERO_NORM):
         raise PoseError("query quaternion has zero norm")
     return q / n[:, None]
@@ -132,7 +138,8 @@ class PoseRetriever:
     # -- candidate ranges ----------------------------------------------------------------------
     def _cells(self, t: np.ndarray) -> np.ndarray:
         """Integer grid cell of each query position, relative to the grid origin."""
-        qc = np.floor(t / self._cell)
+        with np.errstate(over="ignore"):
+            qc = np.floor(np.clip(t / self._cell, -4 * _MAX_CELL_COORD, 4 * _MAX_CELL_COORD))
         # Queries far outside the grid have no neighbours; clamp before the int cast.
         return np.clip(qc, -4 * _MAX_CELL_COORD, 4 * _MAX_CELL_COORD).astype(np.int64) - self._lo
 
@@ -170,6 +177,10 @@ class PoseRetriever:
         if not all(map(math.isfinite, (w, x, y, z))):
             raise PoseError("query quaternion has non-finite components")
         qn = math.sqrt(w * w + x * x + y * y + z * z)
+        if not math.isfinite(qn) or 0 < qn < 1e-150:  # huge or tiny finite components: rescale first
+            s = max(abs(w), abs(x), abs(y), abs(z))
+            w, x, y, z = w / s, x / s, y / s, z / s
+            qn = math.sqrt(w * w + x * x + y * y + z * z)
         if qn < ZERO_NORM:
             raise PoseError("query quaternion has zero norm")
         w, x, y, z = w / qn, x / qn, y / qn, z / qn
@@ -177,7 +188,7 @@ class PoseRetriever:
             return NO_CANDIDATE
         if self._grid:
             lim, c, lo = 4 * _MAX_CELL_COORD, self._cell, self._lo_py
-            key = tuple(int(min(max(math.floor(v / c), -lim), lim)) - o for v, o in zip((tx, ty, tz), lo))
+            key = tuple(math.floor(min(max(v / c, -lim), lim)) - o for v, o in zip((tx, ty, tz), lo))
         else:
             key = ()
         hood = self._hoods.get(key)

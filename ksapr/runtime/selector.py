@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ksapr.errors import KsaprError
+from ksapr.imageio import read_image
 from ksapr.params import DEFAULT_PARAMS
 from ksapr.posefile import PoseSet
 from ksapr.runtime.apr import OnnxApr, PoseFileApr
@@ -189,9 +190,7 @@ class KeyframeSelector:
     def _query_features(self, src, tm: dict) -> tuple[np.ndarray, np.ndarray]:
         """``src``: the frame (BGR array) or its file, decoded here at full resolution."""
         t0 = _now()
-        bgr = src if isinstance(src, np.ndarray) else cv2.imread(str(src), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise KsaprError(f"{src}: cannot read image")
+        bgr = src if isinstance(src, np.ndarray) else read_image(src)  # bounded, header-checked
         gray = preprocess(bgr, self.feature_options)
         t1 = _now()
         kp, de = self._query_sift(gray)
@@ -227,18 +226,16 @@ class KeyframeSelector:
         if onnx and self._pool is not None:
             ftm: dict[str, float] = {}
             pending = (self._pool.submit(self._query_features, str(path), ftm), ftm)
-        img = self.apr.decode(path) if onnx else cv2.imread(str(path), cv2.IMREAD_COLOR)
+        try:
+            img = self.apr.decode(path) if onnx else read_image(path)
+            err = None
+        except KsaprError as e:  # missing, not a regular file, too large, lying header, undecodable
+            img, err = None, str(e)
         dt = 1e3 * (_now() - t0)
         if img is None:
             if pending is not None:
                 pending[0].cancel()
-            return FrameResult(
-                name,
-                False,
-                Reason.BAD_IMAGE,
-                timings={"decode": dt, "total": dt},
-                error=f"{path}: cannot read image (missing, empty or not an image)",
-            )
+            return FrameResult(name, False, Reason.BAD_IMAGE, timings={"decode": dt, "total": dt}, error=err)
         return self._guarded(img, name, t0, {"decode": dt}, pending, str(path) if onnx else None)
 
     def process(self, image: np.ndarray, name: str) -> FrameResult:

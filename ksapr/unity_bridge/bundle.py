@@ -22,7 +22,7 @@ import numpy as np
 
 from ksapr import __version__
 from ksapr.errors import BundleError, KsaprError
-from ksapr.io import atomic_dir, atomic_path
+from ksapr.io import atomic_dir, atomic_path, check_output, read_json_bounded
 from ksapr.io import sha256_file as sha256
 from ksapr.runtime.conventions import check_conventions
 
@@ -158,7 +158,13 @@ def build_bundle(
     allow_convention_mismatch: bool = False,
     warn=lambda s: print(s, file=sys.stderr),
 ) -> BundleReport:
+    out = Path(out)
+    zip_out = Path(str(out) + ".zip") if zip_ else None
+    check_output(out, "bundle", (model, db_path))  # a Unity project or any other folder is never replaced
+    check_output(zip_out, "zip", (model, db_path), "--zip")
     apr, db, lint = _model_and_db(model, db_path)
+    if db.n == 0:
+        raise BundleError(f"{db_path}: the database holds no images; a bundle needs at least one")
     info, meta = apr.info, db.metadata
     check_conventions(info.conventions(), meta, allow_mismatch=allow_convention_mismatch, warn=warn)
     if not lint.ok:
@@ -182,14 +188,13 @@ def build_bundle(
         "FEAT_RESIZE": int(meta["resize"]),
         "FEAT_CROP": int(meta["crop"]),
     }
-    out = Path(out)
     with atomic_dir(out) as tmp:
         assets = tmp / "Assets" / "StreamingAssets" / "KSAPR" / scene
         scripts = tmp / "Assets" / "KSAPR" / "Scripts"
         assets.mkdir(parents=True)
         scripts.mkdir(parents=True)
         shutil.copyfile(model, assets / "model.onnx")
-        shutil.copyfile(db_path, assets / "database.ksdb")
+        (assets / "database.ksdb").write_bytes(db.raw_bytes())  # exactly the bytes that were verified
         for name in SCRIPTS:
             (scripts / name).write_text(render_script(name, values))
         (tmp / "README.md").write_text(bundle_readme(scene, values, lint))
@@ -203,7 +208,7 @@ def build_bundle(
     db.close()
     zip_path = None
     if zip_:
-        zip_path = out.with_suffix(".zip")
+        zip_path = zip_out  # OUT + ".zip", never OUT with its suffix replaced
         with atomic_path(zip_path, suffix=".zip") as tmpzip:
             base = str(tmpzip)[:-4]
             shutil.make_archive(base, "zip", out)
@@ -215,28 +220,42 @@ def verify_bundle(path: str) -> BundleVerification:
     """Re-hash every file, open the database, run the model on one stored image through the reference
     runtime and check manifest ↔ files; :class:`BundleError` lists every mismatch."""
     root = Path(path)
+    if not root.is_dir():
+        raise BundleError(f"{root}: not a folder; --verify takes a bundle folder")
     found = list(root.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
     if len(found) != 1:
         raise BundleError(
             f"{root}: expected one Assets/StreamingAssets/KSAPR/<scene>/manifest.json, found {len(found)}"
         )
     mpath = found[0]
-    try:
-        man = json.loads(mpath.read_text())
-    except ValueError as e:
-        raise BundleError(f"{mpath}: not valid JSON ({e})") from None
+    man = read_json_bounded(mpath, "bundle manifest", 16 * 1024 * 1024, error=BundleError)
+    if not isinstance(man, dict):
+        raise BundleError(f"{mpath}: the manifest must be a JSON object, got {type(man).__name__}")
+    files = man.get("files")
+    if not isinstance(files, dict) or not all(isinstance(v, dict) for v in files.values()):
+        raise BundleError(f"{mpath}: 'files' must map each bundle path to {{bytes, sha256}}")
+    for key, typ in (("scene", str), ("model", dict), ("database", dict), ("params", dict), ("unity", dict)):
+        if not isinstance(man.get(key), typ):
+            raise BundleError(f"{mpath}: '{key}' is missing or not a {typ.__name__}")
+    scene_rel = mpath.parent.relative_to(root).as_posix()
     bad = []
-    for rel, f in man.get("files", {}).items():
+    base = root.resolve()
+    for rel, f in files.items():
         p = root / rel
-        if not p.is_file():
-            bad.append(f"{rel}: missing")
+        if os.path.isabs(rel) or ".." in Path(rel).parts or not p.resolve().is_relative_to(base):
+            bad.append(f"{rel}: lies outside the bundle")
+        elif p.is_symlink() or not p.is_file():
+            bad.append(f"{rel}: missing (or not a regular file)")
         elif p.stat().st_size != f.get("bytes"):
             bad.append(f"{rel}: {p.stat().st_size} bytes, manifest says {f.get('bytes')}")
         elif sha256(p) != f.get("sha256"):
             bad.append(f"{rel}: sha256 differs from the manifest")
-    for s in SCRIPTS:
-        if f"Assets/KSAPR/Scripts/{s}" not in man.get("files", {}):
-            bad.append(f"Assets/KSAPR/Scripts/{s}: not in the manifest")
+    required = [f"Assets/KSAPR/Scripts/{s}" for s in SCRIPTS]
+    required += [f"{scene_rel}/model.onnx", f"{scene_rel}/database.ksdb", "README.md"]
+    bad += [f"{r}: not in the manifest" for r in required if r not in files]
+    on_disk = {q.relative_to(root).as_posix() for q in root.rglob("*") if not q.is_dir()}
+    extra = sorted(on_disk - set(files) - {mpath.relative_to(root).as_posix()})
+    bad += [f"{e}: in the bundle but not in the manifest" for e in extra]
     scene_dir = mpath.parent
     if bad:
         raise BundleError(f"{root}: " + "; ".join(bad))
@@ -244,7 +263,9 @@ def verify_bundle(path: str) -> BundleVerification:
         apr, db, lint = _model_and_db(str(scene_dir / "model.onnx"), str(scene_dir / "database.ksdb"))
     except KsaprError as e:
         raise BundleError(f"{root}: {e}") from None
-    want = build_manifest(apr, db, lint, man.get("scene", ""), man.get("files", {}))
+    if db.n == 0:
+        raise BundleError(f"{root}: the bundle's database holds no images")
+    want = build_manifest(apr, db, lint, man["scene"], files)
     for key in ("model", "database", "params", "pose_frame", "camera_axes", "unity"):
         if want[key] != man.get(key):
             bad.append(f"manifest '{key}' does not match the files ({man.get(key)!r} vs {want[key]!r})")
