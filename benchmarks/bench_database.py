@@ -1,4 +1,8 @@
-"""Open time of a .ksdb vs database size (target: 7 000 images in ≤ 5 ms, independent of size).
+"""Open time of a .ksdb vs database size, for both reader modes.
+
+The default reader makes a private copy at open (O(file size); a file changed under an open reader
+can never crash the process); ``mmap=True`` maps the file (O(1) open: 7 000 images in ≤ 5 ms,
+independent of size).
 
     python benchmarks/bench_database.py [--sizes 1000 7000] [--json]
 
@@ -19,7 +23,7 @@ import cv2
 import numpy as np
 
 from ksapr.export.ksdb_writer import DatabaseContent, write_database
-from ksapr.runtime.database import open_database
+from ksapr.runtime.database import open_database as _open
 
 
 def make(path: Path, n: int, rng) -> None:
@@ -60,9 +64,13 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for n in a.sizes:
+        for n, mm in [(n, mm) for n in a.sizes for mm in (False, True)]:
             p = Path(tmp) / f"db{n}.ksdb"
-            make(p, n, rng)
+            if not p.exists():
+                make(p, n, rng)
+
+            def open_database(path, _mm=mm):
+                return _open(path, mmap=_mm)
 
             def open_close():
                 open_database(p).close()
@@ -79,6 +87,7 @@ def main(argv=None):
 
             rows.append(
                 {
+                    "mode": "mmap" if mm else "private copy",
                     "n_images": n,
                     "file_mb": p.stat().st_size / 1e6,
                     "open_ms": median_ms(open_close),
@@ -89,15 +98,16 @@ def main(argv=None):
     if a.json:
         print(json.dumps(rows, indent=1))
         return
-    print(f"{'images':>8}{'file MB':>10}{'open ms':>10}{'+poses ms':>11}{'+1 image ms':>13}")
+    print(f"{'mode':<14}{'images':>8}{'file MB':>10}{'open ms':>10}{'+poses ms':>11}{'+1 image ms':>13}")
     for r in rows:
         print(
-            f"{r['n_images']:>8}{r['file_mb']:>10.1f}{r['open_ms']:>10.3f}{r['open_plus_poses_ms']:>11.3f}"
+            f"{r['mode']:<14}{r['n_images']:>8}{r['file_mb']:>10.1f}{r['open_ms']:>10.3f}{r['open_plus_poses_ms']:>11.3f}"
             f"{r['open_plus_one_image_ms']:>13.3f}"
         )
+    mm = [r for r in rows if r["mode"] == "mmap"]
     print(
-        f"open time ratio {rows[-1]['n_images']}/{rows[0]['n_images']} images: "
-        f"{rows[-1]['open_ms'] / rows[0]['open_ms']:.2f} (target ≤ 5 ms and ~1)"
+        f"mmap open time ratio {mm[-1]['n_images']}/{mm[0]['n_images']} images: "
+        f"{mm[-1]['open_ms'] / mm[0]['open_ms']:.2f} (target ≤ 5 ms and ~1)"
     )
 
 

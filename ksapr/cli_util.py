@@ -66,9 +66,16 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescrip
     """Shows every option's default; keeps descriptions as written."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors are one line too (``error: … (see PROG --help)``), exit 2."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def make_parser(prog: str | None = None, description: str = "", **kw) -> argparse.ArgumentParser:
     """An argument parser with the conventions of every ksapr command (defaults shown in --help)."""
-    return argparse.ArgumentParser(prog=prog, description=description, formatter_class=_HelpFormatter, **kw)
+    return _Parser(prog=prog, description=description, formatter_class=_HelpFormatter, **kw)
 
 
 def add_subparser(sub, name: str, help: str) -> argparse.ArgumentParser:

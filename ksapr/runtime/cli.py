@@ -216,6 +216,7 @@ def run_main(argv=None) -> int:
                 results.append(r)
                 if fh:
                     fh.write(json.dumps(r.to_dict()) + "\n")
+                    fh.flush()  # a finished frame is on disk (in the temp file) at once
         except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: keep what was written
             interrupted = 143 if isinstance(e, Terminated) else 130
     if a.kept:

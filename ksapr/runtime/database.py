@@ -182,6 +182,7 @@ class Database:
 
     def __init__(self, path: str | os.PathLike, mmap: bool = False):
         self.path = Path(path)
+        self._fd = None
         fd, size = _open_regular(self.path)
         try:
             if size < 16:
@@ -203,7 +204,6 @@ class Database:
                 view.release()
         finally:
             os.close(fd)
-        self._fd = None
         self._buf = memoryview(self._mm).toreadonly()
         self.file_bytes = size
         b = _Buf(self._buf, size, self.path)
@@ -282,6 +282,7 @@ class Database:
                 raise _fail("header max_features disagrees with feature_params_json", self.path)
 
     def _vec(self, name: str) -> np.ndarray:
+        self._check_unchanged()  # every read of the file's arrays passes here
         spec = dict(DATABASE_FIELDS)[name]
         if self._fields[name] is None:
             return np.zeros(0, dtype=spec)
@@ -416,7 +417,6 @@ class Database:
         """The stored (encoded) bytes of image ``i``, CRC-checked on first read."""
         i = self._index(i)
         self._blob_index()
-        self._check_unchanged()
         o = self._vec("image_offsets")
         a, b = int(o[i]), int(o[i + 1])
         start = self._fields["image_data"][0]
@@ -441,7 +441,6 @@ class Database:
             raise DatabaseFormatError(f"{self.path}: has no precomputed features; re-pack with --features sift")
         i = self._index(i)
         self._blob_index()
-        self._check_unchanged()
         fo = self._vec("feature_offsets")
         a, b = int(fo[i]), int(fo[i + 1])
         kd = self._kp_dtype

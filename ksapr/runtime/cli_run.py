@@ -1,0 +1,8 @@
+"""``python -m ksapr.runtime.cli_run`` — same as the ``ksapr-run`` console script."""
+
+import sys
+
+from ksapr.runtime.cli import run_main
+
+if __name__ == "__main__":
+    sys.exit(run_main())

@@ -1,0 +1,116 @@
+"""Hostile inputs, built as files: images whose headers lie, corrupt databases, broken bundles.
+
+Shared by ``tests/test_hostile.py`` (which asserts the promise on every case) and
+``scripts/hostile_tally.py`` (which prints the figures quoted in the README).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+# -- images that claim far more pixels than they hold ----------------------------------------------
+def png_claiming(w: int, h: int) -> bytes:
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
+
+
+def jpeg_claiming(w: int, h: int) -> bytes:
+    _ok, buf = cv2.imencode(".jpg", np.full((16, 16, 3), 128, np.uint8))
+    b = bytearray(buf.tobytes())
+    i = b.index(b"\xff\xc0")
+    b[i + 5 : i + 7] = h.to_bytes(2, "big")
+    b[i + 7 : i + 9] = w.to_bytes(2, "big")
+    return bytes(b)
+
+
+def bmp_claiming(w: int, h: int) -> bytes:
+    return b"BM" + struct.pack("<IHHI", 54, 0, 0, 54) + struct.pack("<IiiHHIIiiII", 40, w, h, 1, 24, 0, 0, 0, 0, 0, 0)
+
+
+def webp_claiming(w: int, h: int) -> bytes:
+    _ok, buf = cv2.imencode(".webp", np.full((16, 16, 3), 128, np.uint8), [cv2.IMWRITE_WEBP_QUALITY, 50])
+    b = bytearray(buf.tobytes())
+    if b[12:16] == b"VP8 ":
+        b[26:28] = struct.pack("<H", w & 0x3FFF)
+        b[28:30] = struct.pack("<H", h & 0x3FFF)
+    return bytes(b)
+
+
+def tiff_claiming(w: int, h: int) -> bytes:
+    entries = [(256, 4, 1, w), (257, 4, 1, h), (258, 3, 1, 8), (259, 3, 1, 1), (262, 3, 1, 1), (273, 4, 1, 8),
+               (277, 3, 1, 1), (278, 4, 1, h), (279, 4, 1, w * h)]  # fmt: skip
+    ifd = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHII", *e) for e in entries) + b"\0\0\0\0"
+    return b"II*\x00" + struct.pack("<I", 8) + ifd
+
+
+def gif_claiming(w: int, h: int) -> bytes:
+    return b"GIF89a" + struct.pack("<HHBBB", w, h, 0, 0, 0) + b",\0\0\0\0\1\0\1\0\0\2\2D\1\0;"
+
+
+LYING_IMAGES = {
+    "png_60000": (".png", lambda: png_claiming(60000, 60000)),
+    "jpeg_30000": (".jpg", lambda: jpeg_claiming(30000, 30000)),
+    "bmp_50000": (".bmp", lambda: bmp_claiming(50000, 50000)),
+    "webp_16383": (".webp", lambda: webp_claiming(16383, 16383)),
+    "tiff_40000": (".tiff", lambda: tiff_claiming(40000, 40000)),
+    "gif_65535": (".gif", lambda: gif_claiming(65535, 65535)),
+}
+BROKEN_IMAGES = {
+    "empty": (".png", lambda: b""),
+    "text": (".png", lambda: b"this is not an image\n" * 10),
+    "truncated_png": (".png", lambda: cv2.imencode(".png", np.full((64, 64), 7, np.uint8))[1].tobytes()[:40]),
+    "exr_magic": (".exr", lambda: b"\x76\x2f\x31\x01" + b"\0" * 200),
+    "png_zero_size": (".png", lambda: png_claiming(0, 10)),
+}
+
+
+# -- databases with one thing wrong -------------------------------------------------------------------
+def write_db(path: Path, **over) -> Path:
+    """A small valid .ksdb, with ``over`` replacing DatabaseContent fields."""
+    from ksapr.export.dbpack import encode_image
+    from ksapr.export.ksdb_writer import DatabaseContent, write_database
+
+    rng = np.random.default_rng(0)
+    n = over.pop("n", 3)
+    imgs = [encode_image((rng.random((64, 64)) * 255).astype(np.uint8), "jpeg", 85) for _ in range(n)]
+    c = dict(
+        names=[f"im{i}.png" for i in range(n)],
+        positions=np.zeros((n, 3)),
+        rotations=np.tile([1.0, 0, 0, 0], (n, 1)),
+        images=imgs,
+        image_size=(64, 64),
+        encoding="jpeg",
+        resize=64,
+        crop=64,
+        d_th=0.5,
+        gamma=10,
+        ratio=0.7,
+    )
+    c.update(over)
+    write_database(path, DatabaseContent(**c))
+    return path
+
+
+HOSTILE_DBS = {
+    "empty_blob": {"images": [b"", b"", b""]},
+    "blob_size_lies": {"images": [jpeg_claiming(380, 380)] * 3},
+    "extra_json_list": {"extra_json": "[]"},
+    "feature_params_bogus": {"feature_params_json": json.dumps({"bogus": 1})},
+    "octave_layers_huge": {"feature_params_json": json.dumps({"n_octave_layers": 100000})},
+    "calibration_not_object": {"calibration_json": "5"},
+    "gamma_zero": {"gamma": 0},
+    "ratio_5": {"ratio": 5.0},
+    "dth_nan": {"d_th": float("nan")},
+    "crop_mismatch": {"crop": 32},
+    "resize_huge": {"resize": 100000, "crop": 64},
+}

@@ -1,0 +1,664 @@
+"""The hostile-input suite: the promise of every command, asserted case by case.
+
+A user error is one typed line and exit 2, before any work where the input allows; a bad frame is a
+``bad_image`` result and the loop goes on; nothing the command did not create is deleted or
+replaced; finished results survive SIGINT / SIGTERM; a hostile file costs bounded memory and time.
+
+Every case is recorded (class, outcome); with ``KSAPR_HOSTILE_TALLY=FILE`` the figures are written
+there (``scripts/hostile_tally.py`` runs this file and prints them).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hostile import BROKEN_IMAGES, HOSTILE_DBS, LYING_IMAGES, write_db
+from synth import make_7scenes, make_nerf, make_pose_onnx
+
+from ksapr.datasets import load_dataset
+from ksapr.device_bench.cli import main as bench_main
+from ksapr.export.cli import main as export_main
+from ksapr.export.dbpack import PackOptions, pack_dataset
+from ksapr.posefile import read_poses, write_poses
+from ksapr.runtime.cli import eval_main, run_main
+
+TALLY: list[dict] = []
+CASE_SECONDS = 60  # a case that takes longer is a hang
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _write_tally():
+    yield
+    out = os.environ.get("KSAPR_HOSTILE_TALLY")
+    if out:
+        Path(out).write_text(json.dumps(TALLY, indent=1))
+
+
+class Hang(Exception):
+    pass
+
+
+@contextmanager
+def time_limit(seconds: int):
+    def on_alarm(signum, frame):
+        raise Hang(f"no answer within {seconds} s")
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def fingerprint(p: Path):
+    """What must not change: type, and content hash (files) or the listing with hashes (folders)."""
+    if not os.path.lexists(p):
+        return None
+    st = os.lstat(p)
+    if stat.S_ISREG(st.st_mode):
+        return ("file", hashlib.sha256(p.read_bytes()).hexdigest())
+    if stat.S_ISDIR(st.st_mode):
+        return ("dir", sorted((str(q.relative_to(p)), fingerprint(q)) for q in p.rglob("*") if not q.is_dir()))
+    return (stat.S_IFMT(st.st_mode), st.st_rdev)
+
+
+def call(main, argv, capsys, cls: str, name: str, expect: str = "typed_error", protect=()):
+    """Run a CLI in-process; assert the promise; record the outcome."""
+    before = {p: fingerprint(Path(p)) for p in protect}
+    outcome, rc, err = "ok", None, ""
+    try:
+        with time_limit(CASE_SECONDS):
+            rc = main([str(a) for a in argv])
+    except Hang:
+        outcome = "hang"
+    except SystemExit as e:  # argparse: usage error
+        rc = e.code
+    except BaseException as e:  # a traceback would have reached the user
+        outcome = f"crash: {type(e).__name__}: {e}"
+    cap = capsys.readouterr()
+    err = cap.err
+    if outcome == "ok":
+        if "Traceback" in err:
+            outcome = "crash: traceback printed"
+        elif expect == "typed_error":
+            lines = [ln for ln in err.splitlines() if ln.strip()]
+            outcome = (
+                "typed_error"
+                if rc == 2 and len(lines) == 1 and lines[0].startswith("error:")
+                else f"wrong: rc {rc}, stderr {err!r}"
+            )
+        else:
+            outcome = "ok" if rc == 0 else f"wrong: rc {rc}, stderr {err!r}"
+    lost = [str(p) for p, fp in before.items() if fingerprint(Path(p)) != fp]
+    if lost:
+        outcome = f"data loss: {lost}"
+    TALLY.append({"class": cls, "case": name, "expect": expect, "outcome": outcome})
+    assert outcome == expect, outcome
+    return cap.out
+
+
+def record(cls: str, name: str, ok: bool, outcome: str = ""):
+    TALLY.append({"class": cls, "case": name, "expect": "ok", "outcome": "ok" if ok else outcome or "wrong"})
+    assert ok, outcome
+
+
+# -- fixtures ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    d = tmp_path_factory.mktemp("hostile")
+    root = make_7scenes(d / "scene", n=5)
+    ds = load_dataset(root)
+    db = d / "s.ksdb"
+    pack_dataset(ds, db, PackOptions(d_th=0.5, gamma=5, progress=False))
+    pred = d / "pred.txt"
+    write_poses(pred, load_dataset(root, split="test").poses)
+    model = make_pose_onnx(d / "m.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32))
+    bundle = d / "bundle"
+    assert export_main(["unity", "--model", str(model), "--db", str(db), "--out", str(bundle)]) == 0
+    return {"d": d, "root": root, "db": db, "pred": pred, "model": model, "bundle": bundle}
+
+
+def _run_args(env, out, extra=()):
+    return ["--db", env["db"], "--pred", env["pred"], "--image-root", env["root"], "--out", out, "--quiet", *extra]
+
+
+# -- A. output paths: nothing the command did not create is replaced ------------------------------------
+def _unity_project(p: Path) -> Path:
+    (p / "Assets" / "Scenes").mkdir(parents=True)
+    (p / "Assets" / "Scenes" / "Main.unity").write_text("scene")
+    (p / "ProjectSettings").mkdir()
+    (p / "ProjectSettings" / "ProjectVersion.txt").write_text("m_EditorVersion: 6000.0")
+    return p
+
+
+def _fifo(p: Path) -> Path:
+    os.mkfifo(p)
+    return p
+
+
+def _chardev(p: Path) -> Path:
+    os.mknod(p, 0o666 | stat.S_IFCHR, os.makedev(1, 3))  # a /dev/null twin
+    return p
+
+
+OUT_CASES = {
+    # name: (command, make the existing --out, expect)
+    "unity_onto_unity_project": ("unity", _unity_project, "typed_error"),
+    "unity_onto_folder_with_files": ("unity", lambda p: (p.mkdir(), (p / "notes.txt").write_text("x"), p)[2], "typed_error"),
+    "unity_onto_a_file": ("unity", lambda p: (p.write_text("x"), p)[1], "typed_error"),
+    "unity_onto_empty_folder": ("unity", lambda p: (p.mkdir(), p)[1], "ok"),
+    "run_onto_fifo": ("run", _fifo, "typed_error"),
+    "run_onto_char_device": ("run", _chardev, "typed_error"),
+    "run_onto_folder": ("run", lambda p: (p.mkdir(), p)[1], "typed_error"),
+    "run_onto_unrelated_file": ("run", lambda p: (p.write_text("my notes\n"), p)[1], "typed_error"),
+    "run_onto_symlink": ("run", lambda p: (p.symlink_to(p.parent / "target.txt"), p)[1], "typed_error"),
+    "run_parent_is_a_file": ("run", lambda p: (p.parent.joinpath("f").write_text("x"), p.parent / "f" / "out.jsonl")[1], "typed_error"),
+    "run_unwritable_place": ("run", lambda p: Path("/proc/ksapr-nowhere/out.jsonl"), "typed_error"),
+    "db_onto_unrelated_file": ("db", lambda p: (p.write_text("not a database"), p)[1], "typed_error"),
+    "db_onto_folder": ("db", lambda p: (p.mkdir(), p)[1], "typed_error"),
+    "db_onto_fifo": ("db", _fifo, "typed_error"),
+    "bench_onto_folder_with_files": ("bench", lambda p: (p.mkdir(), (p / "keep.txt").write_text("x"), p)[2], "typed_error"),
+    "bench_onto_a_file": ("bench", lambda p: (p.write_text("x"), p)[1], "typed_error"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(OUT_CASES))
+def test_output_paths(env, tmp_path, capsys, name):
+    cmd, make, expect = OUT_CASES[name]
+    out = make(tmp_path / "out")
+    protect = [] if expect == "ok" else [out]
+    if cmd == "unity":
+        argv = ["unity", "--model", env["model"], "--db", env["db"], "--out", out]
+        call(export_main, argv, capsys, "output paths", name, expect, protect)
+    elif cmd == "run":
+        call(run_main, _run_args(env, out, ["--json"]), capsys, "output paths", name, expect, protect)
+    elif cmd == "db":
+        call(export_main, ["db", env["root"], "--out", out, "--quiet"], capsys, "output paths", name, expect, protect)
+    else:
+        argv = ["--db", env["db"], "--pred", env["pred"], "--frames", 1, "--warmup", 0, "--out", out, "--json"]
+        call(bench_main, argv, capsys, "output paths", name, expect, protect)
+
+
+def test_outputs_that_are_inputs(env, tmp_path, capsys):
+    c = "output paths"
+    call(
+        export_main,
+        ["unity", "--model", env["model"], "--db", env["db"], "--out", env["db"]],
+        capsys,
+        c,
+        "unity_onto_input_db",
+        protect=[env["db"]],
+    )
+    holder = tmp_path / "holder"
+    holder.mkdir()
+    (holder / "m.onnx").write_bytes(env["model"].read_bytes())
+    argv = ["unity", "--model", holder / "m.onnx", "--db", env["db"], "--out", holder]
+    call(export_main, argv, capsys, c, "unity_onto_folder_holding_inputs", protect=[holder])
+    call(run_main, _run_args(env, env["pred"]), capsys, c, "run_out_is_pred", protect=[env["pred"]])
+    argv = [*_run_args(env, tmp_path / "o.jsonl"), "--kept", env["db"]]
+    call(run_main, argv, capsys, c, "run_kept_is_db", protect=[env["db"]])
+    call(export_main, ["db", env["root"], "--out", env["pred"], "--quiet"], capsys, c, "db_out_is_a_pose_file", protect=[env["pred"]])  # fmt: skip
+
+
+def test_zip_is_out_plus_zip_and_previous_outputs_are_replaced(env, tmp_path, capsys):
+    c = "output paths"
+    unrelated = tmp_path / "X.zip"
+    unrelated.write_bytes(b"my archive")
+    out = tmp_path / "X.v2"
+    argv = ["unity", "--model", env["model"], "--db", env["db"], "--out", out, "--zip"]
+    call(export_main, argv, capsys, c, "zip_does_not_touch_X.zip", "ok", protect=[unrelated])
+    record(c, "zip_named_out_plus_zip", (tmp_path / "X.v2.zip").is_file())
+    call(export_main, argv, capsys, c, "rebuild_over_previous_bundle_and_zip", "ok", protect=[unrelated])
+    (tmp_path / "Y.zip").write_bytes(b"unrelated")
+    argv = ["unity", "--model", env["model"], "--db", env["db"], "--out", tmp_path / "Y", "--zip"]
+    call(export_main, argv, capsys, c, "zip_onto_unrelated_zip", protect=[tmp_path / "Y.zip"])
+    record(c, "refused_zip_leaves_no_bundle", not (tmp_path / "Y").exists())
+    prev = tmp_path / "prev.jsonl"
+    call(run_main, _run_args(env, prev), capsys, c, "run_first", "ok")
+    call(run_main, _run_args(env, prev), capsys, c, "run_over_previous_results", "ok")
+
+
+# -- B. images: one bad frame never kills the run --------------------------------------------------------
+def _frames_with(env, tmp_path, bad: dict) -> tuple[Path, Path]:
+    """An image root with the good test frames plus ``bad`` {name: bytes}; a pose file naming all."""
+    root = tmp_path / "frames"
+    good = read_poses(env["pred"])
+    for n in good.names:
+        (root / n).parent.mkdir(parents=True, exist_ok=True)
+        (root / n).write_bytes((env["root"] / n).read_bytes())
+    names, t, q = list(good.names), list(good.t), list(good.q)
+    for n, data in bad.items():
+        p = root / n
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if data == "fifo":
+            os.mkfifo(p)
+        elif data == "dir":
+            p.mkdir()
+        elif data == "devzero":
+            p.symlink_to("/dev/zero")
+        else:
+            p.write_bytes(data)
+        names.insert(1, n)
+        t.insert(1, good.t[0])
+        q.insert(1, good.q[0])
+    from ksapr.posefile import PoseSet
+
+    pf = tmp_path / "frames.txt"
+    write_poses(pf, PoseSet(names, np.array(t), np.array(q)))
+    return root, pf
+
+
+BAD_FRAMES = {**{k: v for k, v in LYING_IMAGES.items()}, **{k: v for k, v in BROKEN_IMAGES.items()}}
+
+
+@pytest.mark.parametrize("source", ["pred", "model"])
+@pytest.mark.parametrize("name", sorted(BAD_FRAMES) + ["fifo", "dir", "devzero"])
+def test_bad_frame_is_a_result_and_the_loop_goes_on(env, tmp_path, capsys, name, source):
+    if name in BAD_FRAMES:
+        ext, make = BAD_FRAMES[name]
+        data = make()
+    else:
+        ext, data = ".png", name
+    fname = f"seq-03/bad-{name}{ext}"
+    root, pf = _frames_with(env, tmp_path, {fname: data})
+    out = tmp_path / "r.jsonl"
+    lst = tmp_path / "frames.lst"
+    lst.write_text("\n".join(read_poses(pf).names) + "\n")
+    src = ["--pred", pf] if source == "pred" else ["--model", env["model"], "--list", lst]
+    argv = ["--db", env["db"], *src, "--image-root", root, "--out", out, "--quiet", "--json"]
+    t0 = time.perf_counter()
+    call(run_main, argv, capsys, "images", f"{name}_{source}", "ok")
+    rows = [json.loads(ln) for ln in out.read_text().splitlines()]
+    n_expected = len(read_poses(pf))
+    bad = [r for r in rows if r["name"] == fname]
+    record("images", f"{name}_{source}_all_frames_kept", len(rows) == n_expected, f"{len(rows)} of {n_expected}")
+    record(
+        "images",
+        f"{name}_{source}_is_bad_image",
+        bad and bad[0]["reason"] == "bad_image" and bool(bad[0]["error"]),
+        str(bad),
+    )
+    record("images", f"{name}_{source}_bounded_time", time.perf_counter() - t0 < 30)
+    if name in LYING_IMAGES:  # refused from the header, before any decoder allocated its claim
+        record("images", f"{name}_{source}_refused_from_header", "claims" in (bad[0]["error"] or ""), bad[0]["error"])
+
+
+@pytest.mark.parametrize("name", sorted(LYING_IMAGES) + ["empty", "exr_magic"])
+def test_packer_refuses_a_lying_image_before_decoding(env, tmp_path, capsys, name):
+    root = make_nerf(tmp_path / "nerf", n=3, missing=0)
+    meta = json.loads((root / "transforms.json").read_text())
+    ext, make = (LYING_IMAGES | BROKEN_IMAGES)[name]
+    (root / f"images/bad{ext}").write_bytes(make())
+    meta["frames"].append({"file_path": f"images/bad{ext}", "transform_matrix": meta["frames"][0]["transform_matrix"]})
+    (root / "transforms.json").write_text(json.dumps(meta))
+    out = tmp_path / "o.ksdb"
+    for workers in ("1", "2"):
+        call(
+            export_main,
+            ["db", root, "--out", out, "--quiet", "--workers", workers],
+            capsys,
+            "images",
+            f"pack_{name}_w{workers}",
+        )
+        record("images", f"pack_{name}_w{workers}_no_output", not out.exists())
+
+
+def test_bench_skips_bad_frames_and_counts_them(env, tmp_path, capsys):
+    ext, make = LYING_IMAGES["png_60000"]
+    root, pf = _frames_with(env, tmp_path, {f"seq-03/bad{ext}": make(), "seq-03/empty.png": b""})
+    argv = [
+        "--db",
+        env["db"],
+        "--model",
+        env["model"],
+        "--pred",
+        pf,
+        "--image-root",
+        root,
+        "--frames",
+        4,
+        "--warmup",
+        0,
+        "--json",
+    ]
+    out = call(bench_main, argv, capsys, "images", "bench_with_bad_frames", "ok")
+    r = json.loads(out)
+    record("images", "bench_counts_skipped", r["skipped_frames"] == 2, str(r.get("skipped_frames")))
+
+
+def test_api_frames_of_every_wrong_shape(env):
+    from ksapr.runtime import KeyframeSelector, SelectorOptions
+
+    with KeyframeSelector(SelectorOptions(env["db"], predictions=env["pred"], mode="paper")) as sel:
+        name = read_poses(env["pred"]).names[0]
+        for label, img in {"float": np.zeros((64, 64, 3)), "tiny": np.zeros((2, 2), np.uint8),
+                           "5ch": np.zeros((64, 64, 5), np.uint8), "4d": np.zeros((2, 64, 64, 3), np.uint8),
+                           "none": None, "list": [[1, 2]]}.items():  # fmt: skip
+            r = sel.process(img, name)
+            record("images", f"api_{label}", r.reason == "bad_image", str(r.reason))
+
+
+# -- C. --verify ------------------------------------------------------------------------------------------
+def _copy_bundle(env, tmp_path) -> Path:
+    import shutil
+
+    b = tmp_path / "b"
+    shutil.copytree(env["bundle"], b)
+    return b
+
+
+def _manifest(b: Path) -> Path:
+    return next(b.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
+
+
+def _edit(b: Path, fn):
+    m = _manifest(b)
+    man = json.loads(m.read_text())
+    man = fn(man)
+    m.write_text(man if isinstance(man, str) else json.dumps(man))
+
+
+def _sha(p: Path) -> dict:
+    return {"bytes": p.stat().st_size, "sha256": hashlib.sha256(p.read_bytes()).hexdigest()}
+
+
+VERIFY_CASES = {
+    "extra_file": lambda b: (b / "Assets" / "stray.txt").write_text("x"),
+    "model_entry_dropped": lambda b: _edit(b, lambda m: {**m, "files": {k: v for k, v in m["files"].items() if not k.endswith("model.onnx")}}),
+    "database_entry_dropped": lambda b: _edit(b, lambda m: {**m, "files": {k: v for k, v in m["files"].items() if not k.endswith(".ksdb")}}),
+    "readme_entry_dropped": lambda b: _edit(b, lambda m: {**m, "files": {k: v for k, v in m["files"].items() if k != "README.md"}}),
+    "traversal_entry": lambda b: ((b.parent / "outside.txt").write_text("o"), _edit(b, lambda m: {**m, "files": {**m["files"], "../outside.txt": _sha(b.parent / "outside.txt")}})),
+    "absolute_entry": lambda b: _edit(b, lambda m: {**m, "files": {**m["files"], "/etc/hostname": _sha(Path("/etc/hostname"))}}),
+    "manifest_is_list": lambda b: _edit(b, lambda m: "[]"),
+    "files_is_list": lambda b: _edit(b, lambda m: {**m, "files": list(m["files"])}),
+    "no_scene": lambda b: _edit(b, lambda m: {k: v for k, v in m.items() if k != "scene"}),
+    "not_json": lambda b: _edit(b, lambda m: "{not json"),
+    "params_tampered": lambda b: _edit(b, lambda m: {**m, "params": {**m["params"], "gamma": 99}}),
+    "script_tampered": lambda b: (b / "Assets/KSAPR/Scripts/KsAprRetrieval.cs").write_text("// x"),
+    "files_entry_not_object": lambda b: _edit(b, lambda m: {**m, "files": {k: 5 for k in m["files"]}}),
+    "symlinked_file": lambda b: (lambda p: (p.unlink(), p.symlink_to("/etc/hostname")))(b / "README.md"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(VERIFY_CASES))
+def test_verify_refuses(env, tmp_path, capsys, name):
+    b = _copy_bundle(env, tmp_path)
+    VERIFY_CASES[name](b)
+    call(export_main, ["unity", "--verify", b], capsys, "verify", name)
+
+
+def test_verify_clean_and_odd_targets(env, tmp_path, capsys):
+    call(export_main, ["unity", "--verify", env["bundle"]], capsys, "verify", "clean_bundle", "ok")
+    call(export_main, ["unity", "--verify", env["db"]], capsys, "verify", "verify_a_file")
+    call(export_main, ["unity", "--verify", tmp_path / "nothing"], capsys, "verify", "verify_missing")
+    empty = write_db(tmp_path / "empty.ksdb", n=0)
+    argv = ["unity", "--model", env["model"], "--db", empty, "--out", tmp_path / "eb"]
+    call(export_main, argv, capsys, "verify", "zero_image_database_refused_at_build")
+
+
+# -- D. the .ksdb reader -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", sorted(HOSTILE_DBS))
+def test_hostile_database_header_or_blob(tmp_path, capsys, name):
+    p = write_db(tmp_path / f"{name}.ksdb", **HOSTILE_DBS[name])
+    call(export_main, ["inspect", p], capsys, "reader", name)
+
+
+def test_database_special_files_and_changes_under_an_open_reader(env, tmp_path, capsys):
+    from ksapr.runtime import open_database
+
+    c = "reader"
+    call(export_main, ["inspect", _fifo(tmp_path / "f.ksdb")], capsys, c, "fifo_as_ksdb")
+    call(export_main, ["inspect", "/dev/zero"], capsys, c, "dev_zero_as_ksdb")
+    call(export_main, ["inspect", tmp_path], capsys, c, "folder_as_ksdb")
+    call(
+        run_main,
+        ["--db", _fifo(tmp_path / "g.ksdb"), *(_run_args(env, tmp_path / "o.jsonl")[2:])],
+        capsys,
+        c,
+        "fifo_as_run_db",
+    )
+    copy = tmp_path / "c.ksdb"
+    copy.write_bytes(env["db"].read_bytes())
+    db = open_database(copy)
+    ref = [db.image(i).copy() for i in range(db.n)]
+    with open(copy, "r+b") as f:  # truncated in place while open: with a shared map this is SIGBUS
+        f.truncate(100)
+    ok = all(np.array_equal(db.image(i), ref[i]) for i in range(db.n)) and db.features(1)[1].shape[1] == 128
+    record(c, "truncated_while_open", ok)
+    copy.write_bytes(b"\0" * 200000)  # rewritten in place
+    record(c, "rewritten_while_open", all(np.array_equal(db.image(i), ref[i]) for i in range(db.n)))
+    db.close()
+    mm = tmp_path / "m.ksdb"
+    mm.write_bytes(env["db"].read_bytes())
+    db = open_database(mm, mmap=True)
+    with open(mm, "r+b") as f:
+        f.truncate(100)
+    from ksapr.errors import DatabaseFormatError
+
+    try:
+        db.image(0)
+        record(c, "mmap_truncation_typed", False, "no error")
+    except DatabaseFormatError:
+        record(c, "mmap_truncation_typed", True)
+    db.close()
+
+
+def test_text_inputs_bounded_and_typed(env, tmp_path, capsys):
+    c = "reader"
+    call(eval_main, ["--pred", "/dev/zero", "--gt", env["pred"]], capsys, c, "eval_pred_dev_zero")
+    call(eval_main, ["--pred", _fifo(tmp_path / "p.txt"), "--gt", env["pred"]], capsys, c, "eval_pred_fifo")
+    call(eval_main, ["--pred", env["pred"], "--gt", tmp_path], capsys, c, "eval_gt_folder")
+    (tmp_path / "latin1.txt").write_bytes("caf\xe9 1 2 3 1 0 0 0\n".encode("latin-1"))
+    call(eval_main, ["--pred", tmp_path / "latin1.txt", "--gt", env["pred"]], capsys, c, "eval_non_utf8")
+    call(run_main, [*_run_args(env, tmp_path / "o.jsonl"), "--list", "/dev/zero"], capsys, c, "run_list_dev_zero")
+
+
+# -- E. options and values ------------------------------------------------------------------------------------
+RUN_BAD_OPTIONS = {
+    "gamma_negative": ["--gamma", "-5"], "gamma_zero": ["--gamma", "0"], "ratio_5": ["--ratio", "5"],
+    "ratio_0": ["--ratio", "0"], "ratio_nan": ["--ratio", "nan"], "dth_negative": ["--dth", "-1"],
+    "dth_inf": ["--dth", "inf"], "dth_1e39": ["--dth", "1e39"], "threads_0": ["--threads", "0"],
+    "threads_huge": ["--threads", "100000"], "mode_bogus": ["--mode", "turbo"],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(RUN_BAD_OPTIONS))
+def test_run_options_refused_before_any_work(env, tmp_path, capsys, name):
+    out = tmp_path / "o.jsonl"
+    call(run_main, _run_args(env, out, RUN_BAD_OPTIONS[name]), capsys, "options", f"run_{name}")
+    record("options", f"run_{name}_nothing_written", not out.exists())
+
+
+DB_BAD_OPTIONS = {
+    "gamma_negative": ["--gamma", "-1"], "dth_1e39": ["--dth", "1e39"], "dth_zero": ["--dth", "0"],
+    "ratio_0": ["--ratio", "0"], "ratio_2": ["--ratio", "2"], "workers_0": ["--workers", "0"],
+    "quality_500": ["--quality", "500"], "crop_gt_resize": ["--image-size", "100", "200"],
+    "image_size_zero": ["--image-size", "0", "0"], "max_features_negative": ["--max-features", "-1"],
+    "calibration_pairs_0": ["--calibration-pairs", "0", "--calibrate"], "png_level_10": ["--encoding", "png", "--quality", "10"],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(DB_BAD_OPTIONS))
+def test_db_options_refused_before_packing(env, tmp_path, capsys, name):
+    out = tmp_path / "o.ksdb"
+    t0 = time.perf_counter()
+    call(
+        export_main,
+        ["db", env["root"], "--out", out, "--quiet", *DB_BAD_OPTIONS[name]],
+        capsys,
+        "options",
+        f"db_{name}",
+    )
+    record("options", f"db_{name}_before_work", not out.exists() and time.perf_counter() - t0 < 5)
+
+
+def test_bench_options(env, capsys):
+    for name, extra in {
+        "frames_0": ["--frames", "0"],
+        "warmup_negative": ["--warmup", "-1"],
+        "threads_0": ["--threads", "0"],
+    }.items():
+        call(bench_main, ["--db", env["db"], "--pred", env["pred"], *extra], capsys, "options", f"bench_{name}")
+
+
+def _nerf_with(tmp_path, edit) -> Path:
+    root = make_nerf(tmp_path / "n", n=3, missing=0)
+    meta = json.loads((root / "transforms.json").read_text())
+    out = edit(meta, root)
+    if isinstance(out, bytes):
+        (root / "transforms.json").write_bytes(out)
+    else:
+        (root / "transforms.json").write_text(json.dumps(out))
+    return root
+
+
+NERF_CASES = {
+    "frames_is_5": lambda m, r: {**m, "frames": 5},
+    "frame_is_5": lambda m, r: {**m, "frames": [5]},
+    "matrix_strings": lambda m, r: {**m, "frames": [{**m["frames"][0], "transform_matrix": [["a"] * 4] * 4}]},
+    "matrix_nan": lambda m, r: {**m, "frames": [{**m["frames"][0], "transform_matrix": [[float("nan")] * 4] * 4}]},
+    "matrix_overflow": lambda m, r: {**m, "frames": [{**m["frames"][0], "transform_matrix": [[1, 0, 0, 1e39], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}]},
+    "matrix_singular": lambda m, r: {**m, "frames": [{**m["frames"][0], "transform_matrix": [[0.0] * 4] * 4}]},
+    "file_path_traversal": lambda m, r: ((r.parent / "outside.jpg").write_bytes((r / m["frames"][0]["file_path"]).read_bytes()), {**m, "frames": [{**m["frames"][0], "file_path": "../outside.jpg"}]})[1],
+    "file_path_absolute": lambda m, r: {**m, "frames": [{**m["frames"][0], "file_path": "/etc/hostname"}]},
+    "file_path_number": lambda m, r: {**m, "frames": [{**m["frames"][0], "file_path": 7}]},
+    "non_utf8": lambda m, r: json.dumps(m).encode().replace(b"images", b"im\xe9ges", 1),
+    "not_json": lambda m, r: b"{frames: oops",
+    "deep_nesting": lambda m, r: b"[" * 100000 + b"]" * 100000,
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(NERF_CASES))
+def test_dataset_values(tmp_path, capsys, name):
+    root = _nerf_with(tmp_path, NERF_CASES[name])
+    call(export_main, ["db", root, "--out", tmp_path / "o.ksdb", "--quiet"], capsys, "options", f"nerf_{name}")
+
+
+def test_pose_values(env, tmp_path, capsys):
+    from ksapr.runtime.retrieval import PoseRetriever
+
+    c = "options"
+    root = make_7scenes(tmp_path / "s", n=2, seqs=(1, 2), train=(1,))
+    (root / "seq-01/frame-000000.pose.txt").write_text("nan 0 0 0\n" * 4)
+    call(export_main, ["db", root, "--out", tmp_path / "a.ksdb", "--quiet"], capsys, c, "7scenes_nan_pose")
+    m = np.eye(4)
+    m[0, 3] = 1e39
+    np.savetxt(root / "seq-01/frame-000000.pose.txt", m)
+    call(export_main, ["db", root, "--out", tmp_path / "a.ksdb", "--quiet"], capsys, c, "7scenes_overflowing_pose")
+    pf = tmp_path / "p.txt"
+    pf.write_text("\ufeffa.png 0 0 0 1e200 1e200 0 0\nb.png 1e308 0 0 1 0 0 0\n")
+    call(eval_main, ["--pred", pf, "--gt", pf], capsys, c, "posefile_position_1e308")
+    pf.write_text("\ufeffa.png 0 0 0 1e200 1e200 0 0\n")
+    ps = read_poses(pf)
+    record(c, "bom_stripped", ps.names == ["a.png"], str(ps.names))
+    record(c, "huge_quaternion_kept", np.allclose(ps.q[0], [2**-0.5, 2**-0.5, 0, 0]), str(ps.q[0]))
+    r = PoseRetriever(np.random.default_rng(0).random((50, 3)), np.tile([1.0, 0, 0, 0], (50, 1)), 0.3)
+    try:
+        ok = r.query([1e308, -1e308, 1e300], [1e200, 1e200, 0, 0]) == -1
+        ok &= int(r.query_batch([[1e308, 0, 0]], [[1e300, 0, 0, 0]])[0]) == -1
+        record(c, "retrieval_on_1e308", ok)
+    except Exception as e:
+        record(c, "retrieval_on_1e308", False, repr(e))
+    outside = tmp_path / "outside.txt"
+    outside.write_text(f"../{env['root'].name}/seq-03/frame-000000.color.png 0 0 0 1 0 0 0\n")
+    argv = ["--db", env["db"], "--pred", outside, "--image-root", env["root"] / "seq-03", "--quiet"]
+    call(run_main, argv, capsys, c, "run_frame_outside_image_root")
+
+
+# -- F. faults ----------------------------------------------------------------------------------------------------
+def _children(pid: int) -> set[int]:
+    out = set()
+    for t in Path(f"/proc/{pid}/task").glob("*/children"):
+        out |= {int(x) for x in t.read_text().split()}
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG and /proc are Linux")
+def test_sigkill_of_packer_leaves_no_orphans_and_next_run_cleans_temps(tmp_path):
+    root = make_7scenes(tmp_path / "big", n=40, seqs=(1, 2), train=(1, 2))
+    out = tmp_path / "o.ksdb"
+    cmd = [sys.executable, "-m", "ksapr.export.cli", "db", str(root), "--out", str(out), "--workers", "2", "--quiet"]
+    p = subprocess.Popen(cmd)
+    deadline = time.time() + 60
+    kids: set[int] = set()
+    while time.time() < deadline and len(kids) < 2:
+        kids = _children(p.pid)
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    end = time.time() + 10
+    while time.time() < end and any(_alive(k) for k in kids):
+        time.sleep(0.1)
+    record("faults", "workers_die_with_parent", len(kids) >= 2 and not any(_alive(k) for k in kids), f"kids {kids}")
+    stale = tmp_path / f".{out.name}.ksapr-tmp.999999.x"  # as left by a killed run (pid gone)
+    stale.write_text("half")
+    pack_dataset(load_dataset(make_7scenes(tmp_path / "small", n=2)), out, PackOptions(progress=False))
+    record("faults", "stale_temp_removed_by_next_run", not stale.exists() and out.is_file())
+
+
+def test_sigterm_keeps_finished_results(env, tmp_path):
+    root, pf = _frames_with(env, tmp_path, {})
+    names = read_poses(pf)
+    from ksapr.posefile import PoseSet
+
+    many = PoseSet(
+        [f"{i}/{n}" for i in range(40) for n in names.names], np.tile(names.t, (40, 1)), np.tile(names.q, (40, 1))
+    )
+    for i in range(40):
+        for n in names.names:
+            (root / str(i) / n).parent.mkdir(parents=True, exist_ok=True)
+            (root / str(i) / n).symlink_to(root / n)
+    write_poses(pf, many)
+    out = tmp_path / "r.jsonl"
+    cmd = [sys.executable, "-m", "ksapr.runtime.cli_run", "--db", str(env["db"]), "--pred", str(pf), "--image-root",
+           str(root), "--out", str(out), "--quiet", "--mode", "paper"]  # fmt: skip
+    p = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        tmps = list(tmp_path.glob(f".{out.name}.ksapr-tmp.*"))
+        if tmps and tmps[0].read_text().count("\n") >= 3:
+            break
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    rows = out.read_text().splitlines() if out.is_file() else []
+    ok = p.returncode == 143 and len(rows) >= 3 and all(json.loads(r)["name"] for r in rows)
+    ok &= not list(tmp_path.glob(f".{out.name}.ksapr-tmp.*")) and "Traceback" not in err
+    record("faults", "sigterm_keeps_results", ok, f"rc {p.returncode}, {len(rows)} rows, {err[-300:]!r}")
+
+
+def test_outputs_honour_the_umask(env, tmp_path):
+    code = (
+        "import os, sys; os.umask(0o027); from ksapr.export.cli import main; "
+        f"sys.exit(main(['unity', '--model', {str(env['model'])!r}, '--db', {str(env['db'])!r}, '--out', {str(tmp_path / 'b')!r}]))"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+    code2 = (
+        "import os, sys; os.umask(0o027); from ksapr.runtime.cli import run_main; "
+        f"sys.exit(run_main(['--db', {str(env['db'])!r}, '--pred', {str(env['pred'])!r}, '--image-root', "
+        f"{str(env['root'])!r}, '--out', {str(tmp_path / 'r.jsonl')!r}, '--quiet']))"
+    )
+    subprocess.run([sys.executable, "-c", code2], check=True, capture_output=True)
+    modes = {stat.S_IMODE(os.stat(tmp_path / "r.jsonl").st_mode), stat.S_IMODE(os.stat(tmp_path / "b").st_mode)}
+    readme = stat.S_IMODE(os.stat(tmp_path / "b" / "README.md").st_mode)
+    record("faults", "umask_honoured", modes == {0o640, 0o750} and readme == 0o640, f"{modes} {oct(readme)}")
