@@ -52,7 +52,7 @@ def read_bytes_bounded(path: str | os.PathLike, limit: int, what: str = "file", 
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            raise error(f"{p}: is {_kind_of(st.st_mode)}, expected a regular {what} file")
+            raise error(f"{p}: is {_kind_of(st.st_mode)}, expected a regular file ({what})")
         if st.st_size > limit:
             raise error(f"{p}: {st.st_size:,} bytes, more than the {limit:,} a {what} may have")
         chunks, total = [], 0

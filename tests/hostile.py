@@ -113,4 +113,6 @@ HOSTILE_DBS = {
     "dth_nan": {"d_th": float("nan")},
     "crop_mismatch": {"crop": 32},
     "resize_huge": {"resize": 100000, "crop": 64},
+    "position_inf": {"positions": np.array([[np.inf, 0, 0]] * 3)},
+    "rotation_zero": {"rotations": np.zeros((3, 4))},
 }

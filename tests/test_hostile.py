@@ -213,6 +213,22 @@ def test_outputs_that_are_inputs(env, tmp_path, capsys):
     call(export_main, ["db", env["root"], "--out", env["pred"], "--quiet"], capsys, c, "db_out_is_a_pose_file", protect=[env["pred"]])  # fmt: skip
 
 
+def test_model_export_outputs_and_inputs(env, tmp_path, capsys):
+    pytest.importorskip("torch", reason="torch (ksapr[export]) is needed to export models")
+    c = "output paths"
+    notes = tmp_path / "notes.onnx"
+    notes.write_text("not a model")
+    argv = ["model", "ksapr-tiny", "--weights", "random", "--input-size", 32, 32, "--quiet"]
+    call(export_main, [*argv, "--out", notes], capsys, c, "model_onto_unrelated_file", protect=[notes])
+    (tmp_path / "m.int8.onnx").write_text("mine")
+    argv2 = [*argv, "--out", tmp_path / "m.onnx", "--quantize", "int8"]
+    call(export_main, argv2, capsys, c, "model_variant_onto_unrelated_file", protect=[tmp_path / "m.int8.onnx"])
+    record(c, "model_refused_writes_nothing", not (tmp_path / "m.onnx").exists())
+    dfnet = ["model", "dfnet", "--weights", "random", "--input-size", 32, 32, "--out", tmp_path / "d.onnx"]
+    call(export_main, [*dfnet, "--frame-stats", "/dev/zero"], capsys, "reader", "frame_stats_dev_zero")
+    call(export_main, ["model", "dfnet", "--weights", _fifo(tmp_path / "w.pth"), "--out", tmp_path / "e.onnx"], capsys, "reader", "checkpoint_fifo")  # fmt: skip
+
+
 def test_zip_is_out_plus_zip_and_previous_outputs_are_replaced(env, tmp_path, capsys):
     c = "output paths"
     unrelated = tmp_path / "X.zip"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 from typing import NamedTuple
 
@@ -12,7 +13,7 @@ from ksapr.datasets import NATIVE_FRAMES
 from ksapr.errors import ModelExportError
 from ksapr.export.archs import IMAGENET, LAYOUTS, resolve_arch
 from ksapr.export.checkpoint import load_checkpoint, load_weights
-from ksapr.io import sha256_file
+from ksapr.io import read_text_bounded, sha256_file
 from ksapr.runtime.apr import PreprocessRule
 
 
@@ -24,9 +25,10 @@ class CanonicalModel(NamedTuple):
 
 
 def read_frame_stats(path: str) -> np.ndarray:
+    text = read_text_bounded(path, "pose_avg_stats file", 1 << 20, error=ModelExportError)
     try:
-        stats = np.loadtxt(path, dtype=np.float64)
-    except (OSError, ValueError) as e:
+        stats = np.loadtxt(io.StringIO(text), dtype=np.float64)
+    except ValueError as e:
         raise ModelExportError(f"{path}: cannot read pose_avg_stats ({e})") from None
     if stats.shape not in ((3, 4), (4, 4)) or not np.all(np.isfinite(stats)):
         raise ModelExportError(f"{path}: expected a 3x4 or 4x4 matrix, got shape {stats.shape}")

@@ -13,8 +13,10 @@ def load_checkpoint(path: str) -> dict:
     import torch
 
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise ModelExportError(f"{p}: no such checkpoint file")
+    if not p.is_file():
+        raise ModelExportError(f"{p}: is not a regular file (a folder, FIFO or device); expected a checkpoint")
     try:
         obj = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle errors of many kinds

@@ -471,7 +471,13 @@ class Database:
 
     def verify(self) -> None:
         """Check every checksum and every blob (what ``ksapr-export inspect`` does)."""
-        _ = self.positions, self.names
+        _ = self.names
+        t, q = self.positions.astype(np.float64), self.rotations.astype(np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):
+            bad = ~np.isfinite(t).all(1) | ~np.isfinite(q).all(1) | (np.abs(np.linalg.norm(q, axis=1) - 1) > 1e-3)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise _fail(f"{int(bad.sum())} pose(s) are not finite with a unit quaternion (first: image {i})", self.path)
         self._blob_index()
         for i in range(self.n):
             self.image(i)
