@@ -77,12 +77,19 @@ def fuzz(path: str | os.PathLike, iterations: int = 10000, seed: int = 0) -> dic
     examples: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as tmp:
         f = os.path.join(tmp, "m.ksdb")
+        valid_changes = []
         for _ in range(iterations):
+            m = mutate(data, rng)
             with open(f, "wb") as fh:
-                fh.write(mutate(data, rng))
+                fh.write(m)
             try:
                 read_all(f)
                 outcomes["valid"] += 1
+                if len(m) == len(data):
+                    diff = np.flatnonzero(np.frombuffer(m, np.uint8) != np.frombuffer(data, np.uint8))
+                    valid_changes.append(diff.tolist())
+                else:
+                    valid_changes.append(None)  # a length change that reads as valid
             except DatabaseFormatError:
                 outcomes["format_error"] += 1
             except Exception as e:
@@ -96,6 +103,7 @@ def fuzz(path: str | os.PathLike, iterations: int = 10000, seed: int = 0) -> dic
         "format_error": outcomes["format_error"],
         "other_exceptions": outcomes["other_exceptions"],
         "other_examples": examples,
+        "valid_changes": valid_changes,  # per valid read: the byte positions changed (None: length changed)
     }
 
 
@@ -122,9 +130,12 @@ def small_database(path: Path) -> None:
             imgs,
             (96, 96),
             encoding="png",
+            resize=96,
+            crop=96,
             features=feats,
             feature_detector="sift",
             feature_params_json=FeatureOptions(max_features=40).params_json(),
+            max_features=40,
             calibration_json=json.dumps({"pairs": 1}),
             scene="fuzz",
         ),

@@ -20,3 +20,22 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "shared_data" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.shared)
+
+
+def need_tools(*names: str) -> None:
+    """Skip (with the reason) when a tool is missing — but under ``CI=true`` fail loudly: CI's
+    ``.ci/run`` installs every tool the tests use, so a missing one means its install broke."""
+    import shutil
+
+    missing = [n for n in names if shutil.which(n) is None]
+    if not missing:
+        return
+    msg = f"{', '.join(missing)} not installed (.ci/run installs them: apt-get install mono-mcs mono-runtime)"
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"CI=true but {msg}", pytrace=False)
+    pytest.skip(msg)
+
+
+@pytest.fixture
+def mono():
+    need_tools("mcs", "mono")

@@ -15,7 +15,7 @@ from ksapr.export.cli import main as export_main
 from ksapr.export.dbpack import PackOptions, pack_dataset
 from ksapr.export.ksdb_writer import DatabaseContent, build_database
 from ksapr.pose import quat_conjugate, rotation_error_deg
-from ksapr.runtime.database import HEADER_FIELDS, open_database
+from ksapr.runtime.database import DATABASE_FIELDS, HEADER_FIELDS, open_database
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions, to_uint8_descriptors
 from ksapr.schema import SCHEMA_PATH
 
@@ -285,7 +285,21 @@ def test_fuzz_small(packed):
     out, _ = packed
     stats = fuzz(out, iterations=300, seed=1)
     assert stats["other_exceptions"] == 0
-    assert stats["format_error"] > 0 and stats["format_error"] + stats["valid"] == 300
+    assert stats["format_error"] + stats["valid"] == 300
+    # Every byte that carries data is covered by a structural check or a checksum: a mutation reads as
+    # valid only if it touched nothing but padding / unused vtable bytes — a handful, never data.
+    with open_database(out) as db:
+        covered = np.zeros(db.file_bytes, bool)
+        covered[:8] = True  # root offset, identifier
+        for name, f in db._fields.items():
+            if isinstance(f, tuple):
+                start, count = f
+                item = np.dtype(dict(DATABASE_FIELDS)[name]).itemsize
+                covered[start - 4 : start + count * item] = True  # length prefix and elements
+    assert stats["valid"] <= 6, stats["valid"]
+    for changed in stats["valid_changes"]:
+        assert changed is not None, "a mutation that changed the file's length read as valid"
+        assert not covered[changed].any(), f"data bytes {[c for c in changed if covered[c]]} changed, read as valid"
 
 
 def test_fox_database(shared_data, tmp_path):

@@ -1,3 +1,4 @@
+import hashlib
 import json
 import shutil
 import subprocess
@@ -21,9 +22,7 @@ from ksapr.unity_bridge.pose_conversion import dataset_to_unity
 MCS, MONO = shutil.which("mcs"), shutil.which("mono")
 STUBS = __import__("pathlib").Path(__file__).parent / "unity_stubs" / "UnityStubs.cs"
 CHECK = __import__("pathlib").Path(__file__).parent / "csharp" / "KsAprCheck.cs"
-needs_mono = pytest.mark.skipif(
-    not (MCS and MONO), reason="mono-mcs / mono-runtime not installed (.ci/run installs them)"
-)
+needs_mono = pytest.mark.usefixtures("mono")  # skips without mono; fails under CI=true (conftest.need_tools)
 
 
 @pytest.fixture(scope="module")
@@ -197,8 +196,9 @@ def test_csharp_reader_retrieval_conversion_match_python(packed, tmp_path, dbnam
         assert (cs["d_th"], cs["gamma"], cs["ratio"]) == (db.params.d_th, db.params.gamma, db.params.ratio)
         want = PoseRetriever(pos, rot, db.params.d_th).query_batch(q[:, :3], q[:, 3:])
         assert cs["retrieved"] == want.tolist() and -1 in want and (want >= 0).any()
-        assert cs["image_bytes"] == [len(db.image_bytes(i)) for i in range(db.n)]
-        assert cs["descriptor_sums"] == [int(db.features(i)[1].sum(dtype=np.int64)) for i in range(db.n)]
+        # Byte-exact: a same-length wrong slice of an image or of the descriptors fails here.
+        assert cs["image_sha256"] == [hashlib.sha256(db.image_bytes(i)).hexdigest() for i in range(db.n)]
+        assert cs["descriptor_sha256"] == [hashlib.sha256(db.features(i)[1].tobytes()).hexdigest() for i in range(db.n)]
         assert np.array_equal(np.array(cs["keypoints0"], np.float32), db.features(0)[0].astype(np.float32).ravel())
         p, qu = dataset_to_unity(pos.astype(np.float64), rot.astype(np.float64), db.metadata["camera_axes"])
         gp = np.array([u[0] for u in cs["unity"]])

@@ -156,16 +156,19 @@ def _add_unity(sub):
 
 def run_unity(a) -> int:
     from ksapr.errors import BundleError
-    from ksapr.unity_bridge.bundle import build_bundle, verify_bundle
+    from ksapr.unity_bridge.bundle import build_bundle, check_bundle
 
     if a.verify:
-        r = verify_bundle(a.verify)
+        r = check_bundle(a.verify)
+        if a.json:  # the report, whether verification passes or not
+            print(dumps(r.to_dict()))
+            return 0 if r.ok else 2
+        if not r.ok:
+            raise BundleError(f"{a.verify}: " + "; ".join(r.failures()))
         print(
-            dumps(r.to_dict())
-            if a.json
-            else f"{r.bundle}: ok — {r.files} files match the manifest, "
-            f"model runs (pose {[f'{v:.3g}' for v in r.model_pose_on_image0]} on stored image 0), "
-            f"Unity Sentis compatible: {r.unity_compatible}"
+            f"{r.bundle}: ok — {r.files} files match the manifest, model runs (pose "
+            f"{[f'{v:.3g}' for v in r.model_pose_on_image0]} on stored image 0), Unity Sentis compatible: "
+            f"{r.unity_compatible}; the bundle's C# reader: {r.device_reader}"
         )
         return 0
     if not (a.model and a.db and a.out):

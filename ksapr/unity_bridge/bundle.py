@@ -14,7 +14,7 @@ import os
 import re
 import shutil
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -70,17 +70,30 @@ class BundleReport:
 
 @dataclass
 class BundleVerification:
-    """``ksapr-export unity --verify``: every file matched its manifest entry and the model ran."""
+    """``ksapr-export unity --verify``: what the Python checks found (``problems``), the verdict of
+    the bundle's own C# reader (``device_reader``: ``"ok"``, its error, or ``"unavailable: …"``)."""
 
     bundle: str
     scene: str
     files: int
     unity_compatible: bool
-    model_pose_on_image0: list[float]
-    retrieved_for_it: int
+    problems: list[str] = field(default_factory=list)
+    device_reader: str = "unavailable: not run"
+    model_pose_on_image0: list[float] | None = None
+    retrieved_for_it: int | None = None
+
+    def failures(self) -> list[str]:
+        out = list(self.problems)
+        if not (self.device_reader == "ok" or self.device_reader.startswith("unavailable")):
+            out.append(f"the bundle's C# reader: {self.device_reader}")
+        return out
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures()
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {**asdict(self), "ok": self.ok}
 
 
 def _model_and_db(model: str, db_path: str):
@@ -216,10 +229,8 @@ def build_bundle(
     return BundleReport(out, scene, files, lint.ok, lint.problems, zip_path)
 
 
-def verify_bundle(path: str) -> BundleVerification:
-    """Re-hash every file, open the database, run the model on one stored image through the reference
-    runtime and check manifest ↔ files; :class:`BundleError` lists every mismatch."""
-    root = Path(path)
+def _read_manifest(root: Path) -> tuple[Path, dict]:
+    """(path, manifest) — structurally valid, or :class:`BundleError` naming what is wrong."""
     if not root.is_dir():
         raise BundleError(f"{root}: not a folder; --verify takes a bundle folder")
     found = list(root.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
@@ -237,6 +248,10 @@ def verify_bundle(path: str) -> BundleVerification:
     for key, typ in (("scene", str), ("model", dict), ("database", dict), ("params", dict), ("unity", dict)):
         if not isinstance(man.get(key), typ):
             raise BundleError(f"{mpath}: '{key}' is missing or not a {typ.__name__}")
+    return mpath, man
+
+
+def _file_problems(root: Path, mpath: Path, files: dict) -> list[str]:
     scene_rel = mpath.parent.relative_to(root).as_posix()
     bad = []
     base = root.resolve()
@@ -256,32 +271,66 @@ def verify_bundle(path: str) -> BundleVerification:
     on_disk = {q.relative_to(root).as_posix() for q in root.rglob("*") if not q.is_dir()}
     extra = sorted(on_disk - set(files) - {mpath.relative_to(root).as_posix()})
     bad += [f"{e}: in the bundle but not in the manifest" for e in extra]
+    return bad
+
+
+def check_bundle(path: str, device_reader: bool = True) -> BundleVerification:
+    """Every check of ``--verify``, collected (never raises for what it finds; an unreadable
+    manifest is a :class:`BundleError`).  ``problems`` are the Python checks' findings;
+    ``device_reader`` the verdict of the bundle's own C# reader under mono, run independently."""
+    root = Path(path)
+    mpath, man = _read_manifest(root)
+    files = man["files"]
     scene_dir = mpath.parent
-    if bad:
-        raise BundleError(f"{root}: " + "; ".join(bad))
+    rep = BundleVerification(str(root), man["scene"], len(files), bool(man["unity"].get("compatible")))
+    rep.problems = _file_problems(root, mpath, files)
+    reader = root / "Assets/KSAPR/Scripts/KsAprDatabase.cs"
+    if device_reader:
+        from ksapr.unity_bridge.device import device_reader_verdict
+
+        db_file = scene_dir / "database.ksdb"
+        if not reader.is_file() or not db_file.is_file():
+            rep.device_reader = "error: the bundle lacks KsAprDatabase.cs or database.ksdb"
+        else:
+            rep.device_reader = device_reader_verdict(db_file, reader)
+    if rep.problems:  # the files are not what the manifest says: do not run them
+        return rep
     try:
         apr, db, lint = _model_and_db(str(scene_dir / "model.onnx"), str(scene_dir / "database.ksdb"))
     except KsaprError as e:
-        raise BundleError(f"{root}: {e}") from None
-    if db.n == 0:
-        raise BundleError(f"{root}: the bundle's database holds no images")
-    want = build_manifest(apr, db, lint, man["scene"], files)
-    for key in ("model", "database", "params", "pose_frame", "camera_axes", "unity"):
-        if want[key] != man.get(key):
-            bad.append(f"manifest '{key}' does not match the files ({man.get(key)!r} vs {want[key]!r})")
-    img = cv2.cvtColor(db.image(0), cv2.COLOR_GRAY2BGR)
-    pose = apr.infer(apr.preprocess(img))
-    if pose.shape != (1, 7) or not np.all(np.isfinite(pose)):
-        bad.append(f"model output on a stored image is not a finite [1,7] pose: {pose.tolist()}")
-    from ksapr.runtime.retrieval import PoseRetriever
+        rep.problems.append(str(e))
+        return rep
+    try:
+        if db.n == 0:
+            rep.problems.append("the bundle's database holds no images")
+            return rep
+        want = build_manifest(apr, db, lint, man["scene"], files)
+        for key in ("model", "database", "params", "pose_frame", "camera_axes", "unity"):
+            if want[key] != man.get(key):
+                rep.problems.append(f"manifest '{key}' does not match the files ({man.get(key)!r} vs {want[key]!r})")
+        img = cv2.cvtColor(db.image(0), cv2.COLOR_GRAY2BGR)
+        pose = apr.infer(apr.preprocess(img))
+        if pose.shape != (1, 7) or not np.all(np.isfinite(pose)):
+            rep.problems.append(f"model output on a stored image is not a finite [1,7] pose: {pose.tolist()}")
+        else:
+            from ksapr.runtime.retrieval import PoseRetriever
 
-    j = PoseRetriever(db.positions, db.rotations, db.params.d_th).query(pose[0, :3], pose[0, 3:])
-    db.close()
-    if bad:
-        raise BundleError(f"{root}: " + "; ".join(bad))
-    return BundleVerification(
-        str(root), man["scene"], len(man["files"]), man["unity"]["compatible"], pose[0].tolist(), int(j)
-    )
+            rep.model_pose_on_image0 = pose[0].tolist()
+            rep.retrieved_for_it = int(
+                PoseRetriever(db.positions, db.rotations, db.params.d_th).query(pose[0, :3], pose[0, 3:])
+            )
+    finally:
+        db.close()
+    return rep
+
+
+def verify_bundle(path: str, device_reader: bool = True) -> BundleVerification:
+    """:func:`check_bundle`, raising :class:`BundleError` with every problem (the C# reader's
+    failure included; an unavailable mono is reported, not a failure)."""
+    rep = check_bundle(path, device_reader)
+    if not rep.ok:
+        raise BundleError(f"{path}: " + "; ".join(rep.failures()))
+    return rep
 
 
 def bundle_readme(scene: str, v: dict, lint) -> str:

@@ -13,20 +13,31 @@ static class KsAprCheck
     static string D(double v) { return v.ToString("R", CultureInfo.InvariantCulture); }
     static string Arr(float[] a) { return "[" + string.Join(",", a.Select(F)) + "]"; }
     static string ArrD(double[] a) { return "[" + string.Join(",", a.Select(D)) + "]"; }
+    static string Sha(byte[] b)
+    {
+        using (var h = System.Security.Cryptography.SHA256.Create())
+            return string.Concat(h.ComputeHash(b).Select(x => x.ToString("x2")));
+    }
 
     static int Main(string[] args)
     {
         KsAprDatabase db;
         try { db = KsAprDatabase.Load(File.ReadAllBytes(args[0])); }
         catch (KsAprFormatException e) { Console.WriteLine("{\"error\": \"" + e.Message.Replace("\"", "'") + "\"}"); return 3; }
+        try { return Run(db, args); }
+        catch (KsAprFormatException e) { Console.WriteLine("{\"error\": \"" + e.Kind + ": " + e.Message.Replace("\"", "'") + "\"}"); return 3; }
+    }
+
+    static int Run(KsAprDatabase db, string[] args)
+    {
         var sb = new StringBuilder("{");
         sb.Append("\"count\":" + db.Count + ",");
         sb.Append("\"names\":[" + string.Join(",", db.Names.Select(n => "\"" + n + "\"")) + "],");
         sb.Append("\"positions\":" + Arr(db.Positions) + ",\"rotations\":" + Arr(db.Rotations) + ",");
         sb.Append("\"d_th\":" + D(db.DTh) + ",\"gamma\":" + db.Gamma + ",\"ratio\":" + D(db.Ratio) + ",");
         sb.Append("\"camera_axes\":\"" + db.CameraAxes + "\",\"encoding\":\"" + db.Encoding + "\",");
-        sb.Append("\"image_bytes\":[" + string.Join(",", Enumerable.Range(0, db.Count).Select(i => db.ImageBytes(i).Length)) + "],");
-        sb.Append("\"descriptor_sums\":[" + string.Join(",", Enumerable.Range(0, db.Count).Select(i => db.HasFeatures ? db.Descriptors(i).Sum(b => (long)b) : 0)) + "],");
+        sb.Append("\"image_sha256\":[" + string.Join(",", Enumerable.Range(0, db.Count).Select(i => "\"" + Sha(db.ImageBytes(i)) + "\"")) + "],");
+        sb.Append("\"descriptor_sha256\":[" + string.Join(",", Enumerable.Range(0, db.Count).Select(i => "\"" + (db.HasFeatures ? Sha(db.Descriptors(i)) : "") + "\"")) + "],");
         sb.Append("\"keypoints0\":" + (db.HasFeatures ? Arr(db.Keypoints(0)) : "[]") + ",");
         var retrieved = File.ReadAllLines(args[1]).Where(l => l.Trim().Length > 0).Select(l =>
         {

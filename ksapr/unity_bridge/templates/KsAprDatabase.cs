@@ -1,8 +1,11 @@
 // ksapr — dependency-free reader of the .ksdb database (FlatBuffers, schema ksapr/schema/ksdb.fbs).
-// Reads the FlatBuffers wire format directly (root offset, vtables, vectors), checks the file
-// identifier "KSDB", the format version, the header CRC32 and every offset / length before use, and
-// each image / feature block's CRC32 on first read.  Any problem throws KsAprFormatException.
-// Field slots follow the declaration order in ksdb.fbs (as ksapr.runtime.database does).
+// Reads the FlatBuffers wire format directly (root offset, vtables, vectors) and checks what the Python
+// reader (ksapr.runtime.database) checks, at the same moments: at Load the identifier, the format
+// version, every vector's bounds and the header CRC32; on first use the pose, name and blob-index
+// CRC32s (then the offsets' order); each image / feature block's CRC32 on its first read.  Verify()
+// checks everything at once.  Every problem is a KsAprFormatException (Kind: "structure", "checksum",
+// "version" or "identifier"); nothing else escapes.
+// Field slots follow the declaration order in ksdb.fbs (checked against the schema by ksapr's tests).
 using System;
 using System.Globalization;
 using System.Text;
@@ -11,7 +14,9 @@ namespace KsApr
 {
     public sealed class KsAprFormatException : Exception
     {
-        public KsAprFormatException(string message) : base(message) { }
+        public string Kind { get; private set; }
+        public KsAprFormatException(string kind, string message) : base(message) { Kind = kind; }
+        public KsAprFormatException(string message) : this("structure", message) { }
     }
 
     public sealed class KsAprDatabase
@@ -20,18 +25,26 @@ namespace KsApr
         const int F_FORMAT = 0, F_HEADER = 1, F_HEADER_CRC = 2, F_POS = 3, F_ROT = 4, F_NAME_DATA = 5, F_NAME_OFF = 6,
             F_IMG = 7, F_IMG_OFF = 8, F_IMG_CRC = 9, F_KP = 10, F_DESC = 11, F_FEAT_OFF = 12, F_FEAT_CRC = 13;
         const int H_N = 1, H_W = 2, H_H = 3, H_ENC = 4, H_DTH = 8, H_GAMMA = 9, H_RATIO = 10, H_DET = 11,
-            H_KPDT = 14, H_DDIM = 15, H_SCENE = 16, H_FRAME = 18, H_AXES = 19;
+            H_KPDT = 14, H_DDIM = 15, H_SCENE = 16, H_FRAME = 18, H_AXES = 19, H_POSES_CRC = 25, H_NAMES_CRC = 26,
+            H_BLOB_CRC = 27;
 
         readonly byte[] buf;
-        readonly int imgStart, kpStart, descStart;
-        readonly ulong[] imageOffsets;
-        readonly uint[] imageCrc, featureOffsets, featureCrc;
-        readonly bool[] imageChecked, featureChecked;
+        readonly int[] vs = new int[14], vn = new int[14];   // start and element count of each Database vector
+        readonly uint posesCrc, namesCrc, blobCrc;
+        ulong[] imageOffsets;
+        uint[] imageCrc, featureOffsets, featureCrc;
+        bool[] imageChecked, featureChecked;
+        float[] positions, rotations;
+        string[] names;
+        bool blobIndexChecked;
 
         public int Count { get; private set; }
-        public string[] Names { get; private set; }
-        public float[] Positions { get; private set; }   // 3 per image
-        public float[] Rotations { get; private set; }   // 4 per image: w, x, y, z (camera-to-world)
+        /// Image names (CRC-checked on first use).
+        public string[] Names { get { EnsureNames(); return names; } }
+        /// 3 floats per image, camera-to-world (CRC-checked with Rotations on first use).
+        public float[] Positions { get { EnsurePoses(); return positions; } }
+        /// 4 floats per image: w, x, y, z (camera-to-world).
+        public float[] Rotations { get { EnsurePoses(); return rotations; } }
         public double DTh { get; private set; }
         public int Gamma { get; private set; }
         public double Ratio { get; private set; }
@@ -46,7 +59,8 @@ namespace KsApr
         public string CameraAxes { get; private set; }
         public bool HasFeatures { get { return FeatureDetector.Length > 0; } }
 
-        static KsAprFormatException Bad(string m) { return new KsAprFormatException(".ksdb: " + m); }
+        static KsAprFormatException Bad(string m) { return new KsAprFormatException("structure", ".ksdb: " + m); }
+        static KsAprFormatException BadCrc(string what) { return new KsAprFormatException("checksum", ".ksdb: " + what + " checksum mismatch; the file is corrupt"); }
 
         // -- bounds-checked little-endian reads over a region [0, size) of buf starting at base ---------
         struct View
@@ -120,26 +134,32 @@ namespace KsApr
             return ~crc;
         }
 
-        public static KsAprDatabase Load(byte[] data) { return new KsAprDatabase(data); }
+        public static KsAprDatabase Load(byte[] data)
+        {
+            try { return new KsAprDatabase(data); }
+            catch (KsAprFormatException) { throw; }
+            catch (Exception e) { throw Bad("unreadable (" + e.GetType().Name + ": " + e.Message + ")"); }
+        }
 
         KsAprDatabase(byte[] data)
         {
             if (data == null || data.Length < 16) throw Bad("too small to be a .ksdb");
             buf = data;
             if (data[4] != (byte)'K' || data[5] != (byte)'S' || data[6] != (byte)'D' || data[7] != (byte)'B')
-                throw Bad("not a .ksdb file (bad identifier)");
+                throw new KsAprFormatException("identifier", ".ksdb: not a .ksdb file (bad identifier)");
             var v = new View { B = data, Base = 0, Size = data.Length };
             int root = (int)v.U32(0);
             int[] f = Fields(v, root, 14, "Database");
             uint version = U32Field(v, f[F_FORMAT], 0);
             if (version != SupportedFormatVersion)
-                throw Bad("format version " + version + " is not supported (this reader reads " + SupportedFormatVersion + ")");
+                throw new KsAprFormatException("version", ".ksdb: format version " + version + " is not supported (this reader reads " + SupportedFormatVersion + ")");
             Vector(v, f[F_HEADER], 1, out int hs, out int hn, "header");
             if (hn == 0) throw Bad("header is missing");
-            if (Crc32(data, hs, hn) != U32Field(v, f[F_HEADER_CRC], 0)) throw Bad("header checksum mismatch");
+            if (Crc32(data, hs, hn) != U32Field(v, f[F_HEADER_CRC], 0)) throw BadCrc("header");
             var h = new View { B = data, Base = hs, Size = hn };
             int[] hf = Fields(h, (int)h.U32(0), 28, "Header");
             Count = (int)U32Field(h, hf[H_N], 0);
+            if (Count < 0) throw Bad("implausible n_images");
             ImageWidth = (int)U32Field(h, hf[H_W], 0);
             ImageHeight = (int)U32Field(h, hf[H_H], 0);
             int enc = hf[H_ENC] == 0 ? 1 : h.U8(hf[H_ENC]);
@@ -154,49 +174,112 @@ namespace KsApr
             Scene = Str(h, hf[H_SCENE], "scene");
             PoseFrame = Str(h, hf[H_FRAME], "pose_frame");
             CameraAxes = Str(h, hf[H_AXES], "camera_axes");
-
-            Vector(v, f[F_POS], 4, out int ps, out int pn, "positions");
-            Vector(v, f[F_ROT], 4, out int rs, out int rn, "rotations");
-            if (pn != 3 * Count || rn != 4 * Count) throw Bad("pose arrays do not match n_images=" + Count);
-            Positions = Floats(ps, pn);
-            Rotations = Floats(rs, rn);
-            Vector(v, f[F_NAME_DATA], 1, out int nds, out int ndn, "name_data");
-            Vector(v, f[F_NAME_OFF], 4, out int nos, out int non, "name_offsets");
-            if (non != Count + 1) throw Bad("name_offsets has " + non + " entries, expected " + (Count + 1));
-            uint[] no = UInts(nos, non);
-            Names = new string[Count];
-            for (int i = 0; i < Count; i++)
-            {
-                if (no[i] > no[i + 1] || no[i + 1] > ndn) throw Bad("name offsets are corrupt");
-                Names[i] = System.Text.Encoding.UTF8.GetString(buf, nds + (int)no[i], (int)(no[i + 1] - no[i]));
-            }
-            Vector(v, f[F_IMG], 1, out imgStart, out int imgLen, "image_data");
-            Vector(v, f[F_IMG_OFF], 8, out int ios, out int ion, "image_offsets");
-            Vector(v, f[F_IMG_CRC], 4, out int ics, out int icn, "image_crc32");
-            if (ion != Count + 1 || icn != Count) throw Bad("image index does not match n_images");
-            imageOffsets = new ulong[ion];
-            for (int i = 0; i < ion; i++)
-            {
-                imageOffsets[i] = v.U32(ios + 8 * i) | (ulong)v.U32(ios + 8 * i + 4) << 32;
-                if ((i > 0 && imageOffsets[i] < imageOffsets[i - 1]) || imageOffsets[i] > (ulong)imgLen) throw Bad("image offsets are corrupt");
-            }
-            imageCrc = UInts(ics, icn);
+            posesCrc = U32Field(h, hf[H_POSES_CRC], 0);
+            namesCrc = U32Field(h, hf[H_NAMES_CRC], 0);
+            blobCrc = U32Field(h, hf[H_BLOB_CRC], 0);
+            int[] elem = { 4, 1, 4, 4, 4, 1, 4, 1, 8, 4, 1, 1, 4, 4 };
+            string[] what = { "format_version", "header", "header_crc32", "positions", "rotations", "name_data",
+                "name_offsets", "image_data", "image_offsets", "image_crc32", "keypoint_data", "descriptor_data",
+                "feature_offsets", "feature_crc32" };
+            foreach (int i in new[] { F_POS, F_ROT, F_NAME_DATA, F_NAME_OFF, F_IMG, F_IMG_OFF, F_IMG_CRC, F_KP, F_DESC, F_FEAT_OFF, F_FEAT_CRC })
+                Vector(v, f[i], elem[i], out vs[i], out vn[i], what[i]);
+            if (HasFeatures && KeypointDtype != "float32" && KeypointDtype != "float16") throw Bad("unknown keypoint dtype " + KeypointDtype);
+            if (HasFeatures && (DescriptorDim <= 0 || DescriptorDim > 4096)) throw Bad("implausible descriptor_dim " + DescriptorDim);
+            long n = Count;
+            if (vn[F_POS] != 3 * n || vn[F_ROT] != 4 * n) throw Bad("pose arrays do not match n_images=" + Count);
+            if (vn[F_NAME_OFF] != n + 1) throw Bad("name_offsets has " + vn[F_NAME_OFF] + " entries, expected " + (n + 1));
+            if (vn[F_IMG_OFF] != n + 1 || vn[F_IMG_CRC] != n) throw Bad("image index does not match n_images");
+            if (HasFeatures && (vn[F_FEAT_OFF] != n + 1 || vn[F_FEAT_CRC] != n)) throw Bad("feature index does not match n_images");
             imageChecked = new bool[Count];
             featureChecked = new bool[Count];
+        }
+
+        static uint CrcOf(byte[] b, int start, int count, uint crc) { return count == 0 ? crc : Crc32(b, start, count, crc); }
+
+        void EnsurePoses()
+        {
+            if (positions != null) return;
+            uint c = CrcOf(buf, vs[F_POS], 4 * vn[F_POS], 0);
+            c = CrcOf(buf, vs[F_ROT], 4 * vn[F_ROT], c);
+            if (c != posesCrc) throw BadCrc("poses");
+            rotations = Floats(vs[F_ROT], vn[F_ROT]);
+            positions = Floats(vs[F_POS], vn[F_POS]);
+        }
+
+        void EnsureNames()
+        {
+            if (names != null) return;
+            uint c = CrcOf(buf, vs[F_NAME_DATA], vn[F_NAME_DATA], 0);
+            c = CrcOf(buf, vs[F_NAME_OFF], 4 * vn[F_NAME_OFF], c);
+            if (c != namesCrc) throw BadCrc("names");
+            uint[] no = UInts(vs[F_NAME_OFF], vn[F_NAME_OFF]);
+            if (no.Length > 0 && (no[0] != 0 || no[Count] != vn[F_NAME_DATA])) throw Bad("name offsets are corrupt");
+            var o = new string[Count];
+            var utf8 = new UTF8Encoding(false, true);
+            for (int i = 0; i < Count; i++)
+            {
+                if (no[i] > no[i + 1]) throw Bad("name offsets are corrupt");
+                try { o[i] = utf8.GetString(buf, vs[F_NAME_DATA] + (int)no[i], (int)(no[i + 1] - no[i])); }
+                catch (ArgumentException) { throw Bad("an image name is not valid UTF-8"); }
+            }
+            names = o;
+        }
+
+        void EnsureBlobIndex()
+        {
+            if (blobIndexChecked) return;
+            uint c = CrcOf(buf, vs[F_IMG_OFF], 8 * vn[F_IMG_OFF], 0);
+            c = CrcOf(buf, vs[F_IMG_CRC], 4 * vn[F_IMG_CRC], c);
+            c = CrcOf(buf, vs[F_FEAT_OFF], 4 * vn[F_FEAT_OFF], c);
+            c = CrcOf(buf, vs[F_FEAT_CRC], 4 * vn[F_FEAT_CRC], c);
+            if (c != blobCrc) throw BadCrc("blob index");
+            var offs = new ulong[vn[F_IMG_OFF]];
+            for (int i = 0; i < offs.Length; i++)
+            {
+                int a = vs[F_IMG_OFF] + 8 * i;
+                offs[i] = (ulong)(uint)(buf[a] | buf[a + 1] << 8 | buf[a + 2] << 16 | buf[a + 3] << 24)
+                    | (ulong)(uint)(buf[a + 4] | buf[a + 5] << 8 | buf[a + 6] << 16 | buf[a + 7] << 24) << 32;
+                if ((i == 0 && offs[0] != 0) || (i > 0 && offs[i] < offs[i - 1])) throw Bad("image offsets are corrupt");
+            }
+            if (offs.Length > 0 && offs[offs.Length - 1] != (ulong)vn[F_IMG]) throw Bad("image offsets do not end at the image data's end");
+            imageOffsets = offs;
+            imageCrc = UInts(vs[F_IMG_CRC], vn[F_IMG_CRC]);
             if (HasFeatures)
             {
-                if (KeypointDtype != "float32" && KeypointDtype != "float16") throw Bad("unknown keypoint dtype " + KeypointDtype);
-                Vector(v, f[F_KP], 1, out kpStart, out int kpLen, "keypoint_data");
-                Vector(v, f[F_DESC], 1, out descStart, out int descLen, "descriptor_data");
-                Vector(v, f[F_FEAT_OFF], 4, out int fos, out int fon, "feature_offsets");
-                Vector(v, f[F_FEAT_CRC], 4, out int fcs, out int fcn, "feature_crc32");
-                if (fon != Count + 1 || fcn != Count) throw Bad("feature index does not match n_images");
-                featureOffsets = UInts(fos, fon);
-                featureCrc = UInts(fcs, fcn);
-                for (int i = 1; i < fon; i++) if (featureOffsets[i] < featureOffsets[i - 1]) throw Bad("feature offsets decrease");
-                long k = featureOffsets[Count];
-                if (kpLen != k * 2 * KeypointSize || descLen != k * DescriptorDim) throw Bad("feature blobs do not match offsets");
+                uint[] fo = UInts(vs[F_FEAT_OFF], vn[F_FEAT_OFF]);
+                for (int i = 0; i < fo.Length; i++)
+                    if ((i == 0 && fo[0] != 0) || (i > 0 && fo[i] < fo[i - 1])) throw Bad("feature offsets are corrupt");
+                long k = fo.Length > 0 ? fo[fo.Length - 1] : 0;
+                if (vn[F_KP] != k * 2 * KeypointSize || vn[F_DESC] != k * DescriptorDim) throw Bad("feature blobs do not match offsets");
+                featureOffsets = fo;
+                featureCrc = UInts(vs[F_FEAT_CRC], vn[F_FEAT_CRC]);
             }
+            blobIndexChecked = true;
+        }
+
+        /// Every checksum and every blob, as `ksapr-export inspect` does (throws KsAprFormatException).
+        public void Verify()
+        {
+            Guard(() =>
+            {
+                EnsurePoses();
+                EnsureNames();
+                EnsureBlobIndex();
+                for (int i = 0; i < Count; i++)
+                {
+                    ImageBytes(i);
+                    if (HasFeatures) { Descriptors(i); Keypoints(i); }
+                }
+                return 0;
+            });
+        }
+
+        static T Guard<T>(Func<T> f)
+        {
+            try { return f(); }
+            catch (KsAprFormatException) { throw; }
+            catch (ArgumentOutOfRangeException) { throw; }
+            catch (Exception e) { throw Bad("unreadable (" + e.GetType().Name + ": " + e.Message + ")"); }
         }
 
         // Stored as float32; report the short decimal that was packed (0.7, not 0.699999988) as Python does.
@@ -211,54 +294,73 @@ namespace KsApr
         public byte[] ImageBytes(int i)
         {
             CheckIndex(i);
-            int a = imgStart + (int)imageOffsets[i], n = (int)(imageOffsets[i + 1] - imageOffsets[i]);
-            if (!imageChecked[i])
+            return Guard(() =>
             {
-                if (Crc32(buf, a, n) != imageCrc[i]) throw Bad("image " + i + " checksum mismatch");
-                imageChecked[i] = true;
-            }
-            var o = new byte[n];
-            Buffer.BlockCopy(buf, a, o, 0, n);
-            return o;
+                EnsureBlobIndex();
+                int a = vs[F_IMG] + (int)imageOffsets[i], n = (int)(imageOffsets[i + 1] - imageOffsets[i]);
+                if (!imageChecked[i])
+                {
+                    if (Crc32(buf, a, n) != imageCrc[i]) throw BadCrc("image " + i);
+                    imageChecked[i] = true;
+                }
+                var o = new byte[n];
+                Buffer.BlockCopy(buf, a, o, 0, n);
+                return o;
+            });
         }
 
-        public int KeypointCount(int i) { CheckIndex(i); return HasFeatures ? (int)(featureOffsets[i + 1] - featureOffsets[i]) : 0; }
+        public int KeypointCount(int i)
+        {
+            CheckIndex(i);
+            if (!HasFeatures) return 0;
+            EnsureBlobIndex();
+            return (int)(featureOffsets[i + 1] - featureOffsets[i]);
+        }
 
         void CheckFeatures(int i)
         {
             if (!HasFeatures) throw Bad("no precomputed features; re-pack with --features sift");
             CheckIndex(i);
+            EnsureBlobIndex();
             if (featureChecked[i]) return;
             int k0 = (int)featureOffsets[i], k = KeypointCount(i);
-            uint c = Crc32(buf, kpStart + k0 * 2 * KeypointSize, k * 2 * KeypointSize);
-            c = Crc32(buf, descStart + k0 * DescriptorDim, k * DescriptorDim, c);
-            if (c != featureCrc[i]) throw Bad("features of image " + i + " checksum mismatch");
+            uint c = CrcOf(buf, vs[F_KP] + k0 * 2 * KeypointSize, k * 2 * KeypointSize, 0);
+            c = CrcOf(buf, vs[F_DESC] + k0 * DescriptorDim, k * DescriptorDim, c);
+            if (c != featureCrc[i]) throw BadCrc("features of image " + i);
             featureChecked[i] = true;
         }
 
         /// Descriptors of image i: KeypointCount(i) rows of DescriptorDim uint8 values (CV_8U; convert to CV_32F for BFMatcher NORM_L2).
         public byte[] Descriptors(int i)
         {
-            CheckFeatures(i);
-            int k0 = (int)featureOffsets[i], k = KeypointCount(i);
-            var o = new byte[k * DescriptorDim];
-            Buffer.BlockCopy(buf, descStart + k0 * DescriptorDim, o, 0, o.Length);
-            return o;
+            CheckIndex(i);
+            return Guard(() =>
+            {
+                CheckFeatures(i);
+                int k0 = (int)featureOffsets[i], k = KeypointCount(i);
+                var o = new byte[k * DescriptorDim];
+                Buffer.BlockCopy(buf, vs[F_DESC] + k0 * DescriptorDim, o, 0, o.Length);
+                return o;
+            });
         }
 
         /// Keypoints of image i as (x, y) pairs in stored-image pixels.
         public float[] Keypoints(int i)
         {
-            CheckFeatures(i);
-            int k0 = (int)featureOffsets[i], k = KeypointCount(i);
-            var o = new float[2 * k];
-            if (KeypointSize == 4) { Buffer.BlockCopy(buf, kpStart + k0 * 8, o, 0, 8 * k); return o; }
-            for (int j = 0; j < 2 * k; j++)
+            CheckIndex(i);
+            return Guard(() =>
             {
-                int a = kpStart + (k0 * 2 + j) * 2;
-                o[j] = HalfToFloat((ushort)(buf[a] | buf[a + 1] << 8));
-            }
-            return o;
+                CheckFeatures(i);
+                int k0 = (int)featureOffsets[i], k = KeypointCount(i);
+                var o = new float[2 * k];
+                if (KeypointSize == 4) { Buffer.BlockCopy(buf, vs[F_KP] + k0 * 8, o, 0, 8 * k); return o; }
+                for (int j = 0; j < 2 * k; j++)
+                {
+                    int a = vs[F_KP] + (k0 * 2 + j) * 2;
+                    o[j] = HalfToFloat((ushort)(buf[a] | buf[a + 1] << 8));
+                }
+                return o;
+            });
         }
 
         static float HalfToFloat(ushort h)
