@@ -37,9 +37,9 @@ def test_demo_quick_end_to_end(tmp_path):
     assert s["modes_agree"] >= 0.99
     assert s["all"]["n"] == sum(v["frames"] for v in s["per_test_sequence"].values())
     assert s["calibration"]["suggested_gamma"] == s["gamma"]
-    # The paper's effect: kept frames are more accurate than all frames (when any are kept).
-    if s["kept"]["n"]:
-        assert s["kept"]["median_t"] < s["all"]["median_t"]
+    # The paper's effect: frames are kept, and they are more accurate than all frames.
+    assert s["kept"]["n"] > 0
+    assert s["kept"]["median_t"] < s["all"]["median_t"]
     # The test sequence that leaves the training area yields (almost) no keyframes.
     leave = s["per_test_sequence"]["seq-05"]
     assert leave["keyframes"] <= 0.2 * leave["frames"]

@@ -12,7 +12,7 @@ from ksapr.errors import ModelExportError  # noqa: E402
 from ksapr.export.models.adapters import matrix_to_quaternion, polar_rotation  # noqa: E402
 from ksapr.export.models.recipe import recipe_state_dict  # noqa: E402
 from ksapr.export.onnx_export import ARCHS, ExportOptions, build_canonical, export_model, load_checkpoint  # noqa: E402
-from ksapr.pose import quat_to_matrix, rotation_error_deg  # noqa: E402
+from ksapr.pose import matrix_to_quat, quat_to_matrix, rotation_error_deg  # noqa: E402
 from ksapr.runtime.apr import OnnxApr  # noqa: E402
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32).reshape(1, 3, 1, 1)
@@ -151,6 +151,10 @@ def test_frame_stats_bake_dataset_poses(tmp_path):
         l4 = np.vstack([raw[i].numpy(), [0, 0, 0, 1]])
         want = a4 @ mflip @ l4 @ mflip
         assert np.allclose(p[i, :3], want[:3, 3], atol=1e-4)
+        u, _, vt = np.linalg.svd(want[:3, :3])  # the rotation: nearest orthogonal matrix, reflections negated
+        r = u @ vt
+        r = r if np.linalg.det(r) > 0 else -r
+        assert rotation_error_deg(p[i, 3:], matrix_to_quat(r)) < 0.01
     assert meta["camera_axes"] == "opencv"
 
 
@@ -227,3 +231,15 @@ def test_variants_int8_fp16_ort(tmp_path):
     assert (tmp_path / "p.ort").is_file() and d["mobile_usability"]
     for x in rows.values():
         assert np.isfinite(x["latency_ms"]) and x["parity_r_deg"] is not None
+    # Independently of the export's own check: each variant, on images it has not seen, stays within
+    # its stated tolerance of the fp32 model.
+    from ksapr.export.variants import TOLERANCES, within_tolerance
+    from ksapr.export.verify import session, synthetic_images
+
+    apr = OnnxApr(tmp_path / "p.onnx")
+    x = np.concatenate([apr.preprocess(im) for im in synthetic_images(6, seed=11)])
+    ref = session(str(tmp_path / "p.onnx"), 2).run(["pose"], {"image": x})[0]
+    for v, f in (("int8", "p.int8.onnx"), ("fp16", "p.fp16.onnx"), ("ort", "p.ort")):
+        ok, dt, dr = within_tolerance(v, session(str(tmp_path / f), 2).run(["pose"], {"image": x})[0], ref)
+        assert ok, (v, dt, dr, TOLERANCES[v])
+        assert rows[v]["within_tolerance"] is True

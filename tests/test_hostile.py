@@ -295,8 +295,7 @@ def test_bad_frame_is_a_result_and_the_loop_goes_on(env, tmp_path, capsys, name,
     lst.write_text("\n".join(read_poses(pf).names) + "\n")
     src = ["--pred", pf] if source == "pred" else ["--model", env["model"], "--list", lst]
     argv = ["--db", env["db"], *src, "--image-root", root, "--out", out, "--quiet", "--json"]
-    t0 = time.perf_counter()
-    call(run_main, argv, capsys, "images", f"{name}_{source}", "ok")
+    call(run_main, argv, capsys, "images", f"{name}_{source}", "ok")  # within the hang guard
     rows = [json.loads(ln) for ln in out.read_text().splitlines()]
     n_expected = len(read_poses(pf))
     bad = [r for r in rows if r["name"] == fname]
@@ -307,7 +306,6 @@ def test_bad_frame_is_a_result_and_the_loop_goes_on(env, tmp_path, capsys, name,
         bad and bad[0]["reason"] == "bad_image" and bool(bad[0]["error"]),
         str(bad),
     )
-    record("images", f"{name}_{source}_bounded_time", time.perf_counter() - t0 < 30)
     if name in LYING_IMAGES:  # refused from the header, before any decoder allocated its claim
         record("images", f"{name}_{source}_refused_from_header", "claims" in (bad[0]["error"] or ""), bad[0]["error"])
 
@@ -508,17 +506,16 @@ DB_BAD_OPTIONS = {
 
 
 @pytest.mark.parametrize("name", sorted(DB_BAD_OPTIONS))
-def test_db_options_refused_before_packing(env, tmp_path, capsys, name):
+def test_db_options_refused_before_packing(env, tmp_path, capsys, monkeypatch, name):
+    import ksapr.export.dbpack as dbpack
+
     out = tmp_path / "o.ksdb"
-    t0 = time.perf_counter()
-    call(
-        export_main,
-        ["db", env["root"], "--out", out, "--quiet", *DB_BAD_OPTIONS[name]],
-        capsys,
-        "options",
-        f"db_{name}",
-    )
-    record("options", f"db_{name}_before_work", not out.exists() and time.perf_counter() - t0 < 5)
+    packed = []
+    real = dbpack._process
+    monkeypatch.setattr(dbpack, "_process", lambda job: packed.append(job) or real(job))
+    argv = ["db", env["root"], "--out", out, "--quiet", *DB_BAD_OPTIONS[name]]
+    call(export_main, argv, capsys, "options", f"db_{name}")
+    record("options", f"db_{name}_before_work", not out.exists() and not packed, f"{len(packed)} images packed first")
 
 
 def test_bench_options(env, capsys):

@@ -289,28 +289,30 @@ def test_fox_photos(shared_data, tmp_path, capsys):
         == 0
     )
     capsys.readouterr()
-    ratios = {}
-    for mode in ("paper", "fast"):
-        for case in ("gt", "disp"):
-            assert (
-                run_main(
-                    [
-                        "--db",
-                        str(tmp_path / "fox.ksdb"),
-                        "--pred",
-                        str(tmp_path / f"{case}.txt"),
-                        "--image-root",
-                        str(shared_data / "fox"),
-                        "--mode",
-                        mode,
-                        "--json",
-                    ]
-                )
-                == 0
-            )
-            ratios[mode, case] = json.loads(capsys.readouterr().out)["keyframe_ratio"]
-    assert ratios["paper", "gt"] == ratios["fast", "gt"] == 1.0
-    assert ratios["paper", "disp"] == ratios["fast", "disp"] < 0.5
+
+    def run(mode, case, *extra):
+        out = tmp_path / f"{mode}_{case}_{len(extra)}.jsonl"
+        argv = ["--db", str(tmp_path / "fox.ksdb"), "--pred", str(tmp_path / f"{case}.txt"), "--image-root",
+                str(shared_data / "fox"), "--mode", mode, "--out", str(out), "--json", *extra]  # fmt: skip
+        assert run_main(argv) == 0
+        summary = json.loads(capsys.readouterr().out)
+        return summary, [json.loads(ln) for ln in out.read_text().splitlines()]
+
+    res = {(m, c): run(m, c) for m in ("paper", "fast") for c in ("gt", "disp")}
+    for case in ("gt", "disp"):  # per frame, not only the ratio: same candidate, same good-match count
+        paper, fast = res["paper", case][1], res["fast", case][1]
+        assert [(r["name"], r["db_index"], r["matches"]) for r in paper] == [
+            (r["name"], r["db_index"], r["matches"]) for r in fast
+        ]
+    assert res["paper", "gt"][0]["keyframe_ratio"] == res["fast", "gt"][0]["keyframe_ratio"] == 1.0
+    assert res["paper", "disp"][0]["keyframe_ratio"] == res["fast", "disp"][0]["keyframe_ratio"] < 0.5
+    # γ at the median count: half the frames sit just above it, half just below — a count off by
+    # one on any of them changes a decision.
+    counts = sorted(r["matches"] for r in res["paper", "gt"][1])
+    gamma = counts[len(counts) // 2]
+    near = {m: run(m, "gt", "--gamma", str(gamma))[1] for m in ("paper", "fast")}
+    assert [r["keyframe"] for r in near["paper"]] == [r["keyframe"] for r in near["fast"]]
+    assert 0 < sum(r["keyframe"] for r in near["fast"]) < len(near["fast"])
 
 
 def test_ksapr_run_ctrl_c_keeps_what_was_written(scene, tmp_path, monkeypatch, capsys):

@@ -169,6 +169,7 @@ class GammaCalibration:
     p90: float | None = None
     p99: float | None = None
     note: str = ""
+    pair_counts: list[tuple[int, int, int]] = field(default_factory=list)  # (i, j, good matches) per drawn pair
 
     def to_dict(self) -> dict:
         return {k: v for k, v in asdict(self).items() if v is not None or k == "suggested_gamma"}
@@ -195,11 +196,14 @@ def calibrate_gamma(
         i, j = (int(v) for v in rng.integers(0, n, 2))
         if i != j and np.linalg.norm(positions[i] - positions[j]) > d_th:
             pairs.add((min(i, j), max(i, j)))
-    counts = np.array([count_good_matches_gemm(descriptors[i], descriptors[j], ratio) for i, j in sorted(pairs)])
+    drawn = sorted(pairs)
+    counts = np.array([count_good_matches_gemm(descriptors[i], descriptors[j], ratio) for i, j in drawn])
     if len(counts) == 0:
         return GammaCalibration(0, None, d_th, ratio, seed, note=f"no image pairs farther apart than d_th={d_th}")
     p = {f"p{k}": float(np.percentile(counts, k)) for k in (50, 90, 99)}
-    return GammaCalibration(len(counts), int(counts.max()), d_th, ratio, seed, max=int(counts.max()), **p)
+    per_pair = [(i, j, int(c)) for (i, j), c in zip(drawn, counts)]
+    return GammaCalibration(len(counts), int(counts.max()), d_th, ratio, seed, max=int(counts.max()), **p,
+                            pair_counts=per_pair)  # fmt: skip
 
 
 def die_with_parent() -> None:

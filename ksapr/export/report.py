@@ -19,6 +19,7 @@ class VariantRow:
     fp32_ms_same_run: float | None  # fp32 latency timed interleaved with this variant
     lint_ok: bool | None  # None: not an ONNX graph (ORT format)
     note: str = ""
+    within_tolerance: bool | None = None  # variants: deviation from fp32 within ksapr.export.variants.TOLERANCES
 
 
 @dataclass

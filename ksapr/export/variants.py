@@ -15,6 +15,23 @@ from ksapr.export.verify import deviation, session
 from ksapr.runtime.apr import PreprocessRule
 from ksapr.timing import interleaved_ms
 
+#: The stated tolerance of each variant against the fp32 ONNX model: (position error relative to
+#: max(1, |position|), rotation error in degrees).  Measured on PoseNet-ResNet34 with random weights
+#: (int8 static QDQ 1.2e-4 / 1.2°, fp16 1.8e-5 / 0.065°, ORT format 7e-9 / 3e-5°); a variant outside
+#: its tolerance is flagged in the report (``within_tolerance``) and by the test suite.
+TOLERANCES = {"int8": (1e-2, 5.0), "fp16": (1e-3, 0.5), "ort": (1e-5, 0.01)}
+
+
+def within_tolerance(variant: str, got, ref) -> tuple[bool, float, float]:
+    """(within the stated tolerance, position error, rotation error °) of ``got`` against ``ref``."""
+    import numpy as np
+
+    dt, dr = deviation(got, ref)
+    pos_tol, rot_tol = TOLERANCES[variant]
+    scale = max(1.0, float(np.abs(ref[:, :3]).max()))
+    ok = bool(np.all(np.isfinite(got))) and dt <= pos_tol * scale and dr <= rot_tol
+    return ok, dt, dr
+
 
 def variant_row(name, path, final, x, ref, threads: int, runs: int, note: str, fp32_sess) -> VariantRow:
     """Deviation from the fp32 ONNX output ``ref`` on inputs ``x``, latency timed interleaved with fp32."""
@@ -22,31 +39,22 @@ def variant_row(name, path, final, x, ref, threads: int, runs: int, note: str, f
 
     sess = session(path, threads)
     got = sess.run(["pose"], {"image": x})[0]
-    dt, dr = deviation(got, ref)
+    ok, dt, dr = within_tolerance(name, got, ref)
+    if not ok:
+        note += ("; " if note else "") + f"OUTSIDE its tolerance {TOLERANCES[name]} (position rel., rotation °)"
     one = x[:1]
     ms = interleaved_ms(
         {"v": lambda: sess.run(["pose"], {"image": one}), "fp32": lambda: fp32_sess.run(["pose"], {"image": one})},
         runs,
     )
     if path.endswith(".ort"):
-        return VariantRow(name, str(final), os.path.getsize(path), 0, 0, dt, dr, ms["v"], ms["fp32"], None, note)
+        return VariantRow(name, str(final), os.path.getsize(path), 0, 0, dt, dr, ms["v"], ms["fp32"], None, note, ok)
     m = onnx.load(path)
     lint = lint_model(m)
     if not lint.ok:
         note += ("; " if note else "") + "not for Sentis: " + "; ".join(lint.problems)
-    return VariantRow(
-        name,
-        str(final),
-        os.path.getsize(path),
-        lint.opset,
-        len(m.graph.node),
-        dt,
-        dr,
-        ms["v"],
-        ms["fp32"],
-        lint.ok,
-        note,
-    )
+    return VariantRow(name, str(final), os.path.getsize(path), lint.opset, len(m.graph.node), dt, dr, ms["v"],
+                      ms["fp32"], lint.ok, note, ok)  # fmt: skip
 
 
 def quantize_int8(src: str, dst: str, rule: PreprocessRule, calib: list | None, tmp: str) -> str:
