@@ -104,6 +104,7 @@ def test_ksdb_layout_comes_from_the_schema_and_csharp_slots_match():
         "H_N": "n_images", "H_W": "image_width", "H_H": "image_height", "H_ENC": "encoding", "H_DTH": "d_th",
         "H_GAMMA": "gamma", "H_RATIO": "ratio", "H_DET": "feature_detector", "H_KPDT": "keypoint_dtype",
         "H_DDIM": "descriptor_dim", "H_SCENE": "scene", "H_FRAME": "pose_frame", "H_AXES": "camera_axes",
+        "H_RESIZE": "resize", "H_CROP": "crop", "H_FPARAMS": "feature_params_json", "H_MAXF": "max_features",
         "H_POSES_CRC": "poses_crc32", "H_NAMES_CRC": "names_crc32", "H_BLOB_CRC": "blob_index_crc32",
     }  # fmt: skip
     assert set(consts) <= set(names), set(consts) - set(names)

@@ -22,6 +22,7 @@ from ksapr.unity_bridge.pose_conversion import dataset_to_unity
 MCS, MONO = shutil.which("mcs"), shutil.which("mono")
 STUBS = __import__("pathlib").Path(__file__).parent / "unity_stubs" / "UnityStubs.cs"
 CHECK = __import__("pathlib").Path(__file__).parent / "csharp" / "KsAprCheck.cs"
+SHIM = TEMPLATES.parent / "sim" / "OpenCVForUnityShim.cs"  # OpenCV for Unity's documented API
 needs_mono = pytest.mark.usefixtures("mono")  # skips without mono; fails under CI=true (conftest.need_tools)
 
 
@@ -139,7 +140,9 @@ def test_csharp_scripts_compile_against_unity_stubs(packed, tmp_path):
     out = tmp_path / "b"
     build_bundle(str(model), str(d / "lab.ksdb"), str(out), warn=lambda s: None)
     r = subprocess.run(
-        [MCS, "-target:library", f"-out:{tmp_path / 'stubs.dll'}", str(STUBS)], capture_output=True, text=True
+        [MCS, "-target:library", f"-out:{tmp_path / 'stubs.dll'}", str(STUBS), str(SHIM)],
+        capture_output=True,
+        text=True,
     )
     assert r.returncode == 0, r.stdout + r.stderr
     scripts = [str(out / "Assets/KSAPR/Scripts" / s) for s in SCRIPTS]

@@ -149,6 +149,16 @@ def _add_unity(sub):
     p.add_argument("--zip", action="store_true", help="also write OUT.zip")
     p.add_argument("--verify", metavar="DIR", help="check an existing bundle instead of building one")
     p.add_argument(
+        "--simulate",
+        metavar="DIR",
+        help="run the bundle's C# pipeline under mono on native OpenCV beside the Python reference (needs --pred, --image-root)",
+    )
+    p.add_argument(
+        "--pred", help="with --simulate: pose file of the frames' APR poses (names relative to --image-root)"
+    )
+    p.add_argument("--image-root", help="with --simulate: folder the frame names are relative to")
+    p.add_argument("--mode", default="fast", choices=["paper", "fast"], help="with --simulate: the pipeline to run")
+    p.add_argument(
         "--allow-convention-mismatch", action="store_true", help="bundle a model and database that disagree on frames"
     )
     add_json(p, "the bundle (or verification) report")
@@ -158,6 +168,23 @@ def run_unity(a) -> int:
     from ksapr.errors import BundleError
     from ksapr.unity_bridge.bundle import build_bundle, check_bundle
 
+    if a.simulate:
+        from ksapr.unity_bridge.simulate import simulate
+
+        if not (a.pred and a.image_root):
+            raise BundleError("--simulate needs --pred POSES and --image-root DIR")
+        s = simulate(a.simulate, a.pred, a.image_root, a.mode)
+        if a.json:
+            print(dumps(s.to_dict()))
+            return 0
+        print(f"{s.n} frames, mode {s.mode}, native OpenCV {s.native_opencv}: decisions agree {100 * s.agree:.1f}%, "
+              f"match count |C#−Python|/Python p50 {s.match_rel_diff_p50:.3f} p90 {s.match_rel_diff_p90:.3f}, "
+              f"keyframe ratio C# {s.keyframe_ratio:.2f} / Python {s.python_keyframe_ratio:.2f}, "
+              f"APR input max |Δ| {s.apr_input_max_abs_diff:.2e}")  # fmt: skip
+        print("stage medians (ms)    C#   Python")
+        for k in s.csharp_ms:
+            print(f"  {k:<18}{s.csharp_ms[k]:>8.2f}{s.python_ms.get(k, float('nan')):>9.2f}")
+        return 0
     if a.verify:
         r = check_bundle(a.verify)
         if a.json:  # the report, whether verification passes or not

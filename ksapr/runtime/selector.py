@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ksapr.errors import KsaprError
+from ksapr.errors import DatabaseFormatError, KsaprError
 from ksapr.imageio import read_image
 from ksapr.params import DEFAULT_PARAMS
 from ksapr.posefile import PoseSet
@@ -73,6 +73,7 @@ class Reason(_StrEnum):
     FEW_MATCHES = "few_matches"  # a candidate, but fewer than gamma good matches
     INVALID_POSE = "invalid_pose"  # the APR output is not a finite pose with a normalisable quaternion
     BAD_IMAGE = "bad_image"  # the frame could not be read or is not an image
+    BAD_DATABASE = "bad_database"  # the database failed a check while this frame read it (e.g. a checksum)
 
 
 REASONS = tuple(r.value for r in Reason)
@@ -247,6 +248,8 @@ class KeyframeSelector:
             cv2.setNumThreads(self.cv_threads)  # process-global; selectors with other splits may share it
         try:
             r = self._run(image, name, tm, pending, features_from)
+        except DatabaseFormatError as e:  # a stored image / feature block failed its checksum on first read
+            r = FrameResult(name, False, Reason.BAD_DATABASE, error=str(e))
         except Exception as e:  # one bad frame must not stop the loop
             r = FrameResult(name, False, Reason.BAD_IMAGE, error=f"{type(e).__name__}: {e}")
         r.timings = tm

@@ -29,7 +29,7 @@ from ksapr.runtime.conventions import check_conventions
 HERE = Path(__file__).parent
 TEMPLATES = HERE / "templates"
 SCHEMA = HERE / "manifest.schema.json"
-SCRIPTS = ("KsAprDatabase.cs", "KsAprRetrieval.cs", "PoseConversion.cs", "KsAprLocalizer.cs")
+SCRIPTS = ("KsAprDatabase.cs", "KsAprRetrieval.cs", "PoseConversion.cs", "KsAprPipeline.cs", "KsAprLocalizer.cs")
 MANIFEST_VERSION = 1
 
 
@@ -352,8 +352,11 @@ def bundle_readme(scene: str, v: dict, lint) -> str:
    `Assets/KSAPR/Models/` and assign it to the `modelAsset` field of `KsAprLocalizer`.
 3. Add `KsAprLocalizer` to a GameObject; set `arCamera` to the AR Camera's transform (XR Origin).
 4. Each camera frame (e.g. from `ARCameraManager.TryAcquireLatestCpuImage`, converted to a
-   `Texture2D`): call `ProcessFrame(texture)`. Subscribe to `OnPose(position, rotation, isKeyframe)`:
-   keyframes carry the verified APR pose, other frames the pose bridged by AR tracking.
+   `Texture2D`): call `TrySubmit(texture, name)` — it never blocks and returns false while a frame is
+   in flight (that frame is dropped). Subscribe to `OnResult(FrameResult)` (keyframe, reason, matches,
+   database index, per-stage ms) and `OnPose(position, rotation, isKeyframe)`: keyframes carry the
+   verified APR pose, other frames the pose bridged by AR tracking. `mode` = `fast` (stored descriptors,
+   query SIFT on a worker thread while the APR runs on the GPU) or `paper`.
 5. On Android, StreamingAssets are inside the APK: load `database.ksdb` with `UnityWebRequest`
    and pass the bytes to `KsAprDatabase.Load`.
 
@@ -362,7 +365,11 @@ def bundle_readme(scene: str, v: dict, lint) -> str:
 - `KsAprRetrieval.cs`: paper Algorithm 1, exactly as the Python runtime (last of equal minima wins).
 - `PoseConversion.cs`: dataset camera-to-world pose → Unity (left-handed, Y up): world Y flipped,
   camera axes from the database's `camera_axes`.
-- `KsAprLocalizer.cs`: APR → retrieval → SIFT (query and stored image) → `knnMatch(k=2)` → ratio
+- `KsAprPipeline.cs`: the Python reference's pipeline rule for rule (APR input, feature image, SIFT with
+  the stored parameters, retrieval, stored descriptors or SIFT on the stored image, `knnMatch(k=2)`,
+  ratio test, γ), reading every parameter from `database.ksdb` and `manifest.json`; Unity-free, so
+  `ksapr-export unity --simulate` runs this very file under mono on native OpenCV.
+- `KsAprLocalizer.cs`: the MonoBehaviour: APR (Inference Engine, async readback) ∥ query SIFT → ratio
   {v["RATIO"]} → keyframe iff ≥ γ = {v["GAMMA"]} good matches (d_th {v["D_TH"]}).
   Model input {v["INPUT_H"]}×{v["INPUT_W"]} RGB in [0, 1] ({v["PREPROCESS_RULE"]}); feature images
   {v["FEAT_RESIZE"]}² → centre crop {v["FEAT_CROP"]}², gray.

@@ -1,5 +1,7 @@
-// Minimal compile-time stand-ins for the UnityEngine, Unity.InferenceEngine and OpenCVForUnity types the
-// bundle's scripts use.  Test-only: they let mcs type-check the scripts; nothing here runs.
+// Minimal compile-time stand-ins for the UnityEngine and Unity.InferenceEngine types the bundle's scripts
+// use (and OpenCVForUnity's Texture2D helper).  Test-only: they let mcs type-check the scripts; nothing
+// here runs.  OpenCV for Unity's own classes come from ksapr/unity_bridge/sim/OpenCVForUnityShim.cs,
+// which implements their documented signatures on native OpenCV (and does run, in --simulate).
 using System;
 using System.Collections.Generic;
 
@@ -8,7 +10,8 @@ namespace UnityEngine
     public class Object { }
     public class Component : Object { public Transform transform; }
     public class Behaviour : Component { }
-    public class MonoBehaviour : Behaviour { }
+    public class MonoBehaviour : Behaviour { public bool enabled; }
+    public static class Debug { public static void LogError(object m) { } }
     public class Texture2D : Object { public int width, height; }
     public class Transform : Component { public Matrix4x4 localToWorldMatrix; }
     public static class Application { public static string streamingAssetsPath = ""; }
@@ -29,6 +32,7 @@ namespace UnityEngine
 
 namespace UnityEngine.Events
 {
+    public class UnityEvent<T0> { public void Invoke(T0 a) { } }
     public class UnityEvent<T0, T1, T2> { public void Invoke(T0 a, T1 b, T2 c) { } }
 }
 
@@ -40,7 +44,13 @@ namespace Unity.InferenceEngine
     public static class ModelLoader { public static Model Load(ModelAsset a) { throw new NotImplementedException(); } }
     public struct TensorShape { public TensorShape(params int[] d) { } }
     public class Tensor : IDisposable { public void Dispose() { } }
-    public class Tensor<T> : Tensor { public Tensor(TensorShape s, T[] data) { } public T[] DownloadToArray() { throw new NotImplementedException(); } }
+    public class Tensor<T> : Tensor
+    {
+        public Tensor(TensorShape s, T[] data) { }
+        public T[] DownloadToArray() { throw new NotImplementedException(); }
+        public void ReadbackRequest() { }
+        public bool IsReadbackRequestDone() { return true; }
+    }
     public class Worker : IDisposable
     {
         public Worker(Model m, BackendType b) { }
@@ -50,59 +60,8 @@ namespace Unity.InferenceEngine
     }
 }
 
-namespace OpenCVForUnity.CoreModule
-{
-    public class Mat : IDisposable
-    {
-        public Mat() { }
-        public Mat(int rows, int cols, int type) { }
-        public Mat(Mat m, Rect roi) { }
-        public int rows() { return 0; }
-        public int cols() { return 0; }
-        public int get(int row, int col, byte[] data) { return 0; }
-        public Mat clone() { return new Mat(); }
-        public void Dispose() { }
-    }
-    public static class CvType { public const int CV_8UC4 = 24, CV_8UC1 = 0, CV_32F = 5; }
-    public class Size { public Size(double w, double h) { } }
-    public class Rect { public Rect(int x, int y, int w, int h) { } }
-    public class MatOfByte : Mat { public MatOfByte(params byte[] a) { } }
-    public class MatOfKeyPoint : Mat { }
-    public class DMatch { public float distance; public int queryIdx, trainIdx; }
-    public class MatOfDMatch : Mat { public DMatch[] toArray() { return new DMatch[0]; } }
-}
-
-namespace OpenCVForUnity.Features2dModule
-{
-    using OpenCVForUnity.CoreModule;
-    public class SIFT { public static SIFT create() { return new SIFT(); } public void detectAndCompute(Mat img, Mat mask, MatOfKeyPoint kp, Mat desc) { } }
-    public class DescriptorMatcher
-    {
-        public const int BRUTEFORCE = 2;
-        public static DescriptorMatcher create(int type) { return new DescriptorMatcher(); }
-        public void knnMatch(Mat q, Mat t, List<MatOfDMatch> matches, int k) { }
-    }
-}
-
-namespace OpenCVForUnity.ImgcodecsModule
-{
-    using OpenCVForUnity.CoreModule;
-    public static class Imgcodecs { public const int IMREAD_GRAYSCALE = 0; public static Mat imdecode(Mat buf, int flags) { return new Mat(); } }
-}
-
-namespace OpenCVForUnity.ImgprocModule
-{
-    using OpenCVForUnity.CoreModule;
-    public static class Imgproc
-    {
-        public const int COLOR_RGBA2RGB = 1, COLOR_RGBA2GRAY = 11, INTER_AREA = 3;
-        public static void cvtColor(Mat src, Mat dst, int code) { }
-        public static void resize(Mat src, Mat dst, Size size, double fx, double fy, int interp) { }
-    }
-}
-
 namespace OpenCVForUnity.UnityIntegration
 {
     using OpenCVForUnity.CoreModule;
-    public static class OpenCVMatUtils { public static void Texture2DToMat(UnityEngine.Texture2D t, Mat m) { } }
+    public static class OpenCVMatUtils { public static void Texture2DToMat(UnityEngine.Texture2D t, Mat m, bool flipAfter = false) { } }
 }

@@ -24,7 +24,8 @@ namespace KsApr
         public const uint SupportedFormatVersion = 1;
         const int F_FORMAT = 0, F_HEADER = 1, F_HEADER_CRC = 2, F_POS = 3, F_ROT = 4, F_NAME_DATA = 5, F_NAME_OFF = 6,
             F_IMG = 7, F_IMG_OFF = 8, F_IMG_CRC = 9, F_KP = 10, F_DESC = 11, F_FEAT_OFF = 12, F_FEAT_CRC = 13;
-        const int H_N = 1, H_W = 2, H_H = 3, H_ENC = 4, H_DTH = 8, H_GAMMA = 9, H_RATIO = 10, H_DET = 11,
+        const int H_N = 1, H_W = 2, H_H = 3, H_ENC = 4, H_RESIZE = 6, H_CROP = 7, H_DTH = 8, H_GAMMA = 9, H_RATIO = 10, H_DET = 11,
+            H_FPARAMS = 12, H_MAXF = 13,
             H_KPDT = 14, H_DDIM = 15, H_SCENE = 16, H_FRAME = 18, H_AXES = 19, H_POSES_CRC = 25, H_NAMES_CRC = 26,
             H_BLOB_CRC = 27;
 
@@ -52,6 +53,10 @@ namespace KsApr
         public int ImageHeight { get; private set; }
         public string Encoding { get; private set; }     // raw | jpeg | png
         public string FeatureDetector { get; private set; }
+        public int Resize { get; private set; }            // feature images: resize to Resize², centre-crop Crop²
+        public int Crop { get; private set; }
+        public string FeatureParamsJson { get; private set; }  // SIFT parameters (n_octave_layers, contrast_threshold, …)
+        public int MaxFeatures { get; private set; }
         public string KeypointDtype { get; private set; }
         public int DescriptorDim { get; private set; }
         public string Scene { get; private set; }
@@ -169,6 +174,10 @@ namespace KsApr
             Gamma = (int)U32Field(h, hf[H_GAMMA], 0);
             Ratio = Short(hf[H_RATIO] == 0 ? 0f : h.F32(hf[H_RATIO]));
             FeatureDetector = Str(h, hf[H_DET], "feature_detector");
+            Resize = (int)U32Field(h, hf[H_RESIZE], 0);
+            Crop = (int)U32Field(h, hf[H_CROP], 0);
+            FeatureParamsJson = Str(h, hf[H_FPARAMS], "feature_params_json");
+            MaxFeatures = (int)U32Field(h, hf[H_MAXF], 0);
             KeypointDtype = Str(h, hf[H_KPDT], "keypoint_dtype");
             DescriptorDim = (int)U32Field(h, hf[H_DDIM], 0);
             Scene = Str(h, hf[H_SCENE], "scene");

@@ -1,17 +1,24 @@
-// ksapr — KS-APR localizer for Unity (generated for scene "{{SCENE}}" by ksapr {{KSAPR_VERSION}}).
-// Camera frame → APR (Unity Inference Engine / Sentis, ONNX opset <= 15) → pose-based retrieval →
-// OpenCVForUnity SIFT + BFMatcher knnMatch(k=2) + ratio test → keyframe iff good matches >= gamma →
-// OnPose(world pose).  Non-keyframes are bridged by the AR session's tracking (ARFoundation camera
-// pose, paper Fig. 5): world_T_camera = world_T_keyframe · (session_T_keyframe)^-1 · session_T_camera.
-// Put this on a GameObject; assign the model (model.onnx imported as a ModelAsset), the AR camera
-// transform and a frame source (see README.md in the bundle).
+// ksapr — KS-APR localizer for Unity (bundle of scene "{{SCENE}}", ksapr {{KSAPR_VERSION}}).
+// The frame loop never blocks: TrySubmit(frame) returns at once (false while a frame is in flight, so
+// frames are dropped, never queued); the APR is scheduled on the GPU with Inference Engine / Sentis and
+// read back asynchronously; in "fast" mode the query SIFT runs on a worker thread meanwhile; when both
+// are done, retrieval + match + ratio + γ run on the worker thread and OnResult fires on the main thread
+// (from Update).  Parameters come from database.ksdb and manifest.json (KsAprConfig); the inspector
+// fields override them only when set (>= 0).  Non-keyframes are bridged by the AR session's tracking:
+// world_T_camera = world_T_keyframe · (session_T_keyframe)⁻¹ · session_T_camera.
+//
+// Vendor documents each call follows:
+//  - Inference Engine 2.x manual, "Read output from a model asynchronously" (Schedule, PeekOutput,
+//    Tensor.ReadbackRequest, IsReadbackRequestDone, DownloadToArray) and "Get output from a model"
+//    (PeekOutput is owned by the worker: do not Dispose it; rescheduling overwrites it).
+//  - OpenCV for Unity 3.x class reference: UnityIntegration.OpenCVMatUtils.Texture2DToMat (the texture's
+//    rows arrive bottom-up unless flip is requested: we pass flipAfter = true so row 0 is the image top,
+//    as in the Python reference), CoreModule.Mat (a Mat is not shared between threads here: the worker
+//    thread gets its own clone of the frame), Features2dModule.SIFT, DescriptorMatcher.knnMatch.
 using System;
-using System.Collections.Generic;
 using System.IO;
+using System.Threading.Tasks;
 using OpenCVForUnity.CoreModule;
-using OpenCVForUnity.Features2dModule;
-using OpenCVForUnity.ImgcodecsModule;
-using OpenCVForUnity.ImgprocModule;
 using OpenCVForUnity.UnityIntegration;
 using Unity.InferenceEngine;
 using UnityEngine;
@@ -19,140 +26,148 @@ using UnityEngine.Events;
 
 namespace KsApr
 {
+    [Serializable] public class ResultEvent : UnityEvent<FrameResult> { }
     [Serializable] public class PoseEvent : UnityEvent<Vector3, Quaternion, bool> { }
 
     public class KsAprLocalizer : MonoBehaviour
     {
         [Header("Bundle (StreamingAssets/KSAPR/{{SCENE}})")]
         public string sceneFolder = "KSAPR/{{SCENE}}";
-        public ModelAsset modelAsset;               // model.onnx, imported by Inference Engine / Sentis
+        public ModelAsset modelAsset;                 // model.onnx, imported by Inference Engine / Sentis
         public BackendType backend = BackendType.GPUCompute;
-        [Header("KS-APR parameters (defaults: the database's)")]
-        public float dTh = {{D_TH}}f;
-        public int gamma = {{GAMMA}};
-        public float ratio = {{RATIO}}f;
+        public string mode = "fast";                  // "fast" (device path) or "paper" (the paper's sequential path)
+        [Header("Overrides (< 0: the database's value)")]
+        public float dThOverride = -1f;
+        public int gammaOverride = -1;
+        public float ratioOverride = -1f;
         [Header("AR session camera (ARFoundation); null = no bridging")]
         public Transform arCamera;
-        public PoseEvent OnPose = new PoseEvent();  // (position, rotation, isKeyframe) in Unity's frame
-
-        const int InputH = {{INPUT_H}}, InputW = {{INPUT_W}};        // model input (RGB in [0,1])
-        const string PreprocessRule = "{{PREPROCESS_RULE}}";         // resize | resize_short_center_crop
-        const int ShortSide = {{SHORT_SIDE}};
-        const int FeatResize = {{FEAT_RESIZE}}, FeatCrop = {{FEAT_CROP}};
+        public ResultEvent OnResult = new ResultEvent();  // every processed frame, with reason and stage ms
+        public PoseEvent OnPose = new PoseEvent();         // (position, rotation, isKeyframe) in Unity's frame
 
         KsAprDatabase db;
+        KsAprPipeline pipeline;
         Worker worker;
-        SIFT sift;
-        DescriptorMatcher matcher;
         Matrix4x4 worldFromSession = Matrix4x4.identity;
         bool anchored;
+
+        // The frame in flight (at most one).
+        bool busy;
+        string inflightName;
+        Tensor<float> output;                 // PeekOutput: owned by the worker
+        Task<Mat> querySift;                  // fast mode: query descriptors, computed on a worker thread
+        Mat inflightFrame;                    // the worker thread's own copy of the frame
+        Task<FrameResult> verifying;
+        System.Diagnostics.Stopwatch clock;
+        FrameResult pending;
+
+        public bool Busy { get { return busy; } }
 
         void Start()
         {
             string dir = Path.Combine(Application.streamingAssetsPath, sceneFolder);
             // On Android StreamingAssets live inside the APK: read them with UnityWebRequest instead.
-            db = KsAprDatabase.Load(File.ReadAllBytes(Path.Combine(dir, "database.ksdb")));
+            try
+            {
+                db = KsAprDatabase.Load(File.ReadAllBytes(Path.Combine(dir, "database.ksdb")));
+                var cfg = KsAprConfig.FromBundle(db, File.ReadAllText(Path.Combine(dir, "manifest.json")));
+                if (dThOverride >= 0) cfg.DTh = dThOverride;
+                if (gammaOverride >= 0) cfg.Gamma = gammaOverride;
+                if (ratioOverride >= 0) cfg.Ratio = ratioOverride;
+                pipeline = new KsAprPipeline(db, cfg, mode);
+            }
+            catch (KsAprFormatException e) { Debug.LogError("KS-APR: the database is unusable — " + e.Message); enabled = false; return; }
             worker = new Worker(ModelLoader.Load(modelAsset), backend);
-            sift = SIFT.create();
-            matcher = DescriptorMatcher.create(DescriptorMatcher.BRUTEFORCE);
         }
 
         void OnDestroy()
         {
             worker?.Dispose();
+            pipeline?.Dispose();
         }
 
-        /// Process one camera frame (RGBA texture).  Returns true for a keyframe.
-        public bool ProcessFrame(Texture2D frame)
+        /// Submit a camera frame (RGBA texture).  Never blocks; false if a frame is still in flight (dropped).
+        public bool TrySubmit(Texture2D frame, string name = "")
         {
+            if (busy || pipeline == null) return false;
+            busy = true;
+            inflightName = name;
+            clock = System.Diagnostics.Stopwatch.StartNew();
+            pending = new FrameResult { Name = name };
             var rgba = new Mat(frame.height, frame.width, CvType.CV_8UC4);
-            OpenCVMatUtils.Texture2DToMat(frame, rgba);
-            double[] pose = RunApr(rgba);                        // x y z qw qx qy qz, camera-to-world
-            double[] t = { pose[0], pose[1], pose[2] }, q = { pose[3], pose[4], pose[5], pose[6] };
-            int j = KsAprRetrieval.Retrieve(db.Positions, db.Rotations, t, q, dTh);
-            bool keyframe = j >= 0 && GoodMatches(rgba, j) >= gamma;
-            rgba.Dispose();
-            if (keyframe)
+            OpenCVMatUtils.Texture2DToMat(frame, rgba, true);
+            var w = System.Diagnostics.Stopwatch.StartNew();
+            float[] chw = pipeline.AprInput(rgba, true);
+            pending.Ms["apr_preprocess"] = KsAprPipeline.Ms(w);
+            using (var input = new Tensor<float>(new TensorShape(1, 3, pipeline.Cfg.InputH, pipeline.Cfg.InputW), chw))
+                worker.Schedule(input);
+            output = worker.PeekOutput(pipeline.Cfg.OutputName) as Tensor<float>;
+            output.ReadbackRequest();                       // asynchronous GPU → CPU copy
+            inflightFrame = rgba;
+            if (mode == "fast")
             {
-                PoseConversion.DatasetToUnity(t, q, db.CameraAxes, out Vector3 p, out Quaternion r);
+                Mat own = rgba.clone();                     // the worker thread's own Mat
+                querySift = Task.Run(() =>
+                {
+                    var fw = System.Diagnostics.Stopwatch.StartNew();
+                    using (Mat fi = pipeline.FeatureImage(own, true))
+                    {
+                        double pre = KsAprPipeline.Ms(fw);
+                        fw.Restart();
+                        Mat d = pipeline.QueryDescriptors(fi);
+                        lock (pending) { pending.Ms["feature_preprocess"] = pre; pending.Ms["query_features"] = KsAprPipeline.Ms(fw); }
+                        own.Dispose();
+                        return d;
+                    }
+                });
+            }
+            return true;
+        }
+
+        void Update()
+        {
+            if (!busy) return;
+            if (verifying == null)
+            {
+                if (!output.IsReadbackRequestDone()) return;  // poll, never wait
+                float[] o = output.DownloadToArray();         // ready: does not block now
+                lock (pending) pending.Ms["apr"] = KsAprPipeline.Ms(clock) - pending.Ms["apr_preprocess"];
+                double[] pose = { o[0], o[1], o[2], o[3], o[4], o[5], o[6] };
+                Mat frame = inflightFrame;
+                Task<Mat> q = querySift;
+                verifying = Task.Run(() =>
+                {
+                    Func<Mat> desc = q != null ? () => q.Result : (Func<Mat>)null;  // fast: the SIFT thread's (already running)
+                    return pipeline.Verify(inflightName, pose, () => pipeline.FeatureImage(frame, true), desc, pending);
+                });
+                return;
+            }
+            if (!verifying.IsCompleted) return;
+            FrameResult r = verifying.Result;
+            r.Ms["total"] = KsAprPipeline.Ms(clock);
+            inflightFrame.Dispose();
+            verifying = null; querySift = null; busy = false;
+            Deliver(r);
+        }
+
+        void Deliver(FrameResult r)
+        {
+            OnResult.Invoke(r);
+            if (r.Keyframe)
+            {
+                PoseConversion.DatasetToUnity(r.T, r.Q, db.CameraAxes, out Vector3 p, out Quaternion q);
                 if (arCamera != null)
                 {
-                    worldFromSession = Matrix4x4.TRS(p, r, Vector3.one) * arCamera.localToWorldMatrix.inverse;
+                    worldFromSession = Matrix4x4.TRS(p, q, Vector3.one) * arCamera.localToWorldMatrix.inverse;
                     anchored = true;
                 }
-                OnPose.Invoke(p, r, true);
+                OnPose.Invoke(p, q, true);
             }
             else if (anchored && arCamera != null)
             {
                 Matrix4x4 m = worldFromSession * arCamera.localToWorldMatrix;
                 OnPose.Invoke(m.GetColumn(3), m.rotation, false);
             }
-            return keyframe;
-        }
-
-        double[] RunApr(Mat rgba)
-        {
-            var rgb = new Mat();
-            Imgproc.cvtColor(rgba, rgb, Imgproc.COLOR_RGBA2RGB);
-            Mat input = new Mat();
-            if (PreprocessRule == "resize")
-            {
-                Imgproc.resize(rgb, input, new Size(InputW, InputH), 0, 0, Imgproc.INTER_AREA);
-            }
-            else
-            {
-                double s = (double)ShortSide / Math.Min(rgb.rows(), rgb.cols());
-                var scaled = new Mat();
-                Imgproc.resize(rgb, scaled, new Size(Math.Round(rgb.cols() * s), Math.Round(rgb.rows() * s)), 0, 0, Imgproc.INTER_AREA);
-                int y0 = (scaled.rows() - InputH) / 2, x0 = (scaled.cols() - InputW) / 2;
-                input = new Mat(scaled, new OpenCVForUnity.CoreModule.Rect(x0, y0, InputW, InputH)).clone();
-                scaled.Dispose();
-            }
-            var pixels = new byte[InputH * InputW * 3];
-            input.get(0, 0, pixels);
-            var chw = new float[3 * InputH * InputW];
-            for (int i = 0; i < InputH * InputW; i++)
-                for (int c = 0; c < 3; c++)
-                    chw[c * InputH * InputW + i] = pixels[3 * i + c] / 255f;
-            using (var tensor = new Tensor<float>(new TensorShape(1, 3, InputH, InputW), chw))
-            {
-                worker.Schedule(tensor);
-            }
-            var output = worker.PeekOutput("pose") as Tensor<float>;
-            float[] o = output.DownloadToArray();
-            rgb.Dispose(); input.Dispose();
-            return new double[] { o[0], o[1], o[2], o[3], o[4], o[5], o[6] };
-        }
-
-        int GoodMatches(Mat rgba, int j)
-        {
-            Mat query = FeatureImage(rgba);
-            Mat stored = Imgcodecs.imdecode(new MatOfByte(db.ImageBytes(j)), Imgcodecs.IMREAD_GRAYSCALE);
-            var kq = new MatOfKeyPoint(); var ks = new MatOfKeyPoint();
-            Mat dq = new Mat(), ds = new Mat();
-            sift.detectAndCompute(query, new Mat(), kq, dq);
-            sift.detectAndCompute(stored, new Mat(), ks, ds);    // the paper's path: SIFT on the stored image
-            var knn = new List<MatOfDMatch>();
-            if (dq.rows() > 0 && ds.rows() > 1) matcher.knnMatch(dq, ds, knn, 2);
-            int good = 0;
-            foreach (MatOfDMatch m in knn)
-            {
-                DMatch[] pair = m.toArray();
-                if (pair.Length == 2 && pair[0].distance < ratio * pair[1].distance) good++;
-            }
-            query.Dispose(); stored.Dispose(); dq.Dispose(); ds.Dispose();
-            return good;
-        }
-
-        static Mat FeatureImage(Mat rgba)
-        {
-            var gray = new Mat(); var small = new Mat();
-            Imgproc.cvtColor(rgba, gray, Imgproc.COLOR_RGBA2GRAY);
-            Imgproc.resize(gray, small, new Size(FeatResize, FeatResize), 0, 0, Imgproc.INTER_AREA);
-            int o = (FeatResize - FeatCrop) / 2;
-            Mat crop = new Mat(small, new OpenCVForUnity.CoreModule.Rect(o, o, FeatCrop, FeatCrop)).clone();
-            gray.Dispose(); small.Dispose();
-            return crop;
         }
     }
 }

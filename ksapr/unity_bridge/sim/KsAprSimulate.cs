@@ -1,0 +1,96 @@
+// ksapr simulator driver: runs the bundle's own pipeline (KsAprPipeline.cs, KsAprDatabase.cs,
+// KsAprRetrieval.cs) under mono on native OpenCV, with APR poses from a pose file (the pose-source
+// seam; the Sentis path of KsAprLocalizer.cs is compiled against stubs only).  One JSON line per frame.
+//   mono KsAprSimulate.exe DB MANIFEST POSES IMAGE_ROOT MODE DUMP_DIR DUMP_N
+using System;
+using System.Collections.Generic;
+using System.Diagnostics;
+using System.Globalization;
+using System.IO;
+using System.Linq;
+using System.Text;
+using System.Threading.Tasks;
+using KsApr;
+using OpenCVForUnity.CoreModule;
+using OpenCVForUnity.ImgcodecsModule;
+
+static class KsAprSimulate
+{
+    static string J(string s) { return s == null ? "null" : "\"" + s.Replace("\\", "\\\\").Replace("\"", "\\\"") + "\""; }
+    static string D(double v) { return v.ToString("R", CultureInfo.InvariantCulture); }
+
+    static int Main(string[] a)
+    {
+        KsAprDatabase db;
+        try { db = KsAprDatabase.Load(File.ReadAllBytes(a[0])); }
+        catch (KsAprFormatException e) { Console.Error.WriteLine(e.Kind + ": " + e.Message); return 3; }
+        var cfg = KsAprConfig.FromBundle(db, File.ReadAllText(a[1]));
+        string mode = a[4], dump = a[5];
+        int dumpN = int.Parse(a[6]);
+        Core.setNumThreads(1);
+        var poses = File.ReadAllLines(a[2]).Select(l => l.Split('#')[0].Trim()).Where(l => l.Length > 0).Select(l => l.Split((char[])null, StringSplitOptions.RemoveEmptyEntries)).ToList();
+        Console.WriteLine("{\"native_opencv\": " + J(Core.VERSION) + ",\"config\":{\"d_th\":" + D(cfg.DTh) + ",\"gamma\":" + cfg.Gamma
+            + ",\"ratio\":" + D(cfg.Ratio) + ",\"resize\":" + cfg.FeatResize + ",\"crop\":" + cfg.FeatCrop + ",\"max_features\":" + cfg.MaxFeatures
+            + ",\"n_octave_layers\":" + cfg.OctaveLayers + ",\"contrast_threshold\":" + D(cfg.ContrastThreshold) + ",\"edge_threshold\":"
+            + D(cfg.EdgeThreshold) + ",\"sigma\":" + D(cfg.Sigma) + ",\"input_size\":[" + cfg.InputH + "," + cfg.InputW + "],\"rule\":"
+            + J(cfg.Rule) + ",\"short_side\":" + cfg.ShortSide + ",\"color_order\":" + J(cfg.ColorOrder) + "}}");
+        using (var p = new KsAprPipeline(db, cfg, mode))
+        {
+            int k = 0;
+            foreach (var f in poses)
+            {
+                string name = f[0];
+                double[] pose = f.Skip(1).Select(s => double.Parse(s, CultureInfo.InvariantCulture)).ToArray();
+                var r = new FrameResult { Name = name };
+                var w = Stopwatch.StartNew();
+                Mat frame = Imgcodecs.imread(Path.Combine(a[3], name), Imgcodecs.IMREAD_COLOR);  // the camera hands over pixels
+                r.Ms["frame_source"] = KsAprPipeline.Ms(w);
+                if (frame.empty()) { r.Reason = "bad_image"; r.Error = "cannot read " + name; }
+                else
+                {
+                    var total = Stopwatch.StartNew();
+                    Task<Mat> sift = null;
+                    if (mode == "fast")  // as KsAprLocalizer: the query SIFT on a worker thread while the APR runs
+                    {
+                        var fr = r;
+                        sift = Task.Run(() =>
+                        {
+                            var fw = Stopwatch.StartNew();
+                            Mat fi = p.FeatureImage(frame, false);
+                            double pre = KsAprPipeline.Ms(fw);
+                            fw.Restart();
+                            Mat d = p.QueryDescriptors(fi);
+                            fi.Dispose();
+                            lock (fr) { fr.Ms["feature_preprocess"] = pre; fr.Ms["query_features"] = KsAprPipeline.Ms(fw); }
+                            return d;
+                        });
+                    }
+                    w.Restart();
+                    float[] x = p.AprInput(frame, false);
+                    r.Ms["apr_preprocess"] = KsAprPipeline.Ms(w);
+                    if (k < dumpN)
+                    {
+                        var bytes = new byte[4 * x.Length];
+                        Buffer.BlockCopy(x, 0, bytes, 0, bytes.Length);
+                        File.WriteAllBytes(Path.Combine(dump, k + ".f32"), bytes);
+                    }
+                    w.Restart();
+                    double[] apr = pose;  // the pose-source seam: a pose file instead of Sentis
+                    lock (r) r.Ms["apr"] = KsAprPipeline.Ms(w);
+                    p.Verify(name, apr, () => p.FeatureImage(frame, false), sift == null ? (Func<Mat>)null : () => sift.Result, r);
+                    double tot = KsAprPipeline.Ms(total);
+                    if (sift != null && !sift.IsCompleted) sift.Wait();  // a no-candidate frame's SIFT: not in its total, not in the next frame's
+                    lock (r) r.Ms["total"] = tot;
+                }
+                frame.Dispose();
+                var sb = new StringBuilder("{");
+                sb.Append("\"name\":" + J(r.Name) + ",\"keyframe\":" + (r.Keyframe ? "true" : "false") + ",\"reason\":" + J(r.Reason));
+                sb.Append(",\"matches\":" + (r.Matches < 0 ? "null" : r.Matches.ToString()) + ",\"db_index\":" + r.DbIndex + ",\"error\":" + J(r.Error));
+                sb.Append(",\"ms\":{" + string.Join(",", r.Ms.Select(kv => J(kv.Key) + ":" + D(kv.Value))) + "}}");
+                Console.WriteLine(sb.ToString());
+                k++;
+            }
+        }
+        return 0;
+    }
+}

@@ -1,0 +1,101 @@
+// ksapr — a small C ABI over native OpenCV (Debian libopencv-dev 4.6) for the OpenCVForUnity API shim
+// (OpenCVForUnityShim.cs), so that the bundle's own C# scripts run under mono on real OpenCV.
+// Build: g++ -O2 -shared -fPIC ksapr_cv_shim.cpp $(pkg-config --cflags --libs opencv4) -o libksapr_cv_shim.so
+// Every entry point catches cv::Exception and returns -1 (message: ks_last_error).
+#include <opencv2/core.hpp>
+#include <opencv2/features2d.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <cstring>
+#include <string>
+#include <vector>
+
+static thread_local std::string g_err;
+#define KS_TRY try {
+#define KS_CATCH(ret) } catch (const cv::Exception& e) { g_err = e.what(); return ret; } catch (const std::exception& e) { g_err = e.what(); return ret; }
+
+extern "C" {
+const char* ks_version() { return CV_VERSION; }
+const char* ks_last_error() { return g_err.c_str(); }
+
+void* ks_mat_new() { return new cv::Mat(); }
+void* ks_mat_new_size(int rows, int cols, int type) { KS_TRY return new cv::Mat(rows, cols, type, cv::Scalar::all(0)); KS_CATCH(nullptr) }
+void ks_mat_free(void* m) { delete static_cast<cv::Mat*>(m); }
+int ks_mat_rows(void* m) { return static_cast<cv::Mat*>(m)->rows; }
+int ks_mat_cols(void* m) { return static_cast<cv::Mat*>(m)->cols; }
+int ks_mat_type(void* m) { return static_cast<cv::Mat*>(m)->type(); }
+long ks_mat_total_bytes(void* m) { auto* a = static_cast<cv::Mat*>(m); return (long)(a->total() * a->elemSize()); }
+void* ks_mat_clone(void* m) { KS_TRY return new cv::Mat(static_cast<cv::Mat*>(m)->clone()); KS_CATCH(nullptr) }
+void* ks_mat_roi(void* m, int x, int y, int w, int h) { KS_TRY return new cv::Mat(*static_cast<cv::Mat*>(m), cv::Rect(x, y, w, h)); KS_CATCH(nullptr) }
+
+// Copy `n` bytes starting at element (row, col) — continuous rows, as OpenCVForUnity's Mat.get/put do.
+static int copy_at(cv::Mat* a, int row, int col, unsigned char* out, const unsigned char* in, long n) {
+    if (row < 0 || col < 0 || row >= a->rows || col >= a->cols) { g_err = "index out of range"; return -1; }
+    size_t es = a->elemSize();
+    long done = 0;
+    for (int r = row; r < a->rows && done < n; r++) {
+        unsigned char* p = a->ptr<unsigned char>(r) + (r == row ? col : 0) * es;
+        long avail = (long)((a->cols - (r == row ? col : 0)) * es);
+        long k = std::min(avail, n - done);
+        if (out) std::memcpy(out + done, p, k); else std::memcpy(p, in + done, k);
+        done += k;
+    }
+    return (int)done;
+}
+int ks_mat_get(void* m, int row, int col, unsigned char* out, long n) { KS_TRY return copy_at(static_cast<cv::Mat*>(m), row, col, out, nullptr, n); KS_CATCH(-1) }
+int ks_mat_put(void* m, int row, int col, const unsigned char* in, long n) { KS_TRY return copy_at(static_cast<cv::Mat*>(m), row, col, nullptr, in, n); KS_CATCH(-1) }
+int ks_mat_convert(void* src, void* dst, int type, double alpha, double beta) {
+    KS_TRY static_cast<cv::Mat*>(src)->convertTo(*static_cast<cv::Mat*>(dst), type, alpha, beta); return 0; KS_CATCH(-1)
+}
+
+int ks_imdecode(void* buf, int flags, void* dst) { KS_TRY *static_cast<cv::Mat*>(dst) = cv::imdecode(*static_cast<cv::Mat*>(buf), flags); return 0; KS_CATCH(-1) }
+int ks_imread(const char* path, int flags, void* dst) { KS_TRY *static_cast<cv::Mat*>(dst) = cv::imread(path, flags); return 0; KS_CATCH(-1) }
+int ks_cvt_color(void* src, void* dst, int code) { KS_TRY cv::cvtColor(*static_cast<cv::Mat*>(src), *static_cast<cv::Mat*>(dst), code); return 0; KS_CATCH(-1) }
+int ks_resize(void* src, void* dst, double w, double h, double fx, double fy, int interp) {
+    KS_TRY cv::resize(*static_cast<cv::Mat*>(src), *static_cast<cv::Mat*>(dst), cv::Size((int)w, (int)h), fx, fy, interp); return 0; KS_CATCH(-1)
+}
+int ks_set_num_threads(int n) { cv::setNumThreads(n); return 0; }
+
+struct Sift { cv::Ptr<cv::SIFT> p; };
+void* ks_sift_create(int nfeatures, int layers, double contrast, double edge, double sigma) {
+    KS_TRY return new Sift{cv::SIFT::create(nfeatures, layers, contrast, edge, sigma)}; KS_CATCH(nullptr)
+}
+void ks_sift_free(void* s) { delete static_cast<Sift*>(s); }
+// Keypoints are written into `kp` as an N×7 CV_32F Mat: x, y, size, angle, response, octave, class_id
+// (the layout of OpenCVForUnity's MatOfKeyPoint).
+int ks_sift_detect_and_compute(void* s, void* img, void* mask, void* kp, void* desc) {
+    KS_TRY
+    std::vector<cv::KeyPoint> k;
+    cv::Mat* m = static_cast<cv::Mat*>(mask);
+    static_cast<Sift*>(s)->p->detectAndCompute(*static_cast<cv::Mat*>(img), m && !m->empty() ? *m : cv::noArray(), k,
+                                               *static_cast<cv::Mat*>(desc));
+    cv::Mat out((int)k.size(), 7, CV_32F);
+    for (size_t i = 0; i < k.size(); i++) {
+        float* r = out.ptr<float>((int)i);
+        r[0] = k[i].pt.x; r[1] = k[i].pt.y; r[2] = k[i].size; r[3] = k[i].angle; r[4] = k[i].response;
+        r[5] = (float)k[i].octave; r[6] = (float)k[i].class_id;
+    }
+    *static_cast<cv::Mat*>(kp) = out;
+    return (int)k.size();
+    KS_CATCH(-1)
+}
+
+struct Matcher { cv::Ptr<cv::DescriptorMatcher> p; };
+void* ks_matcher_create(int type) { KS_TRY return new Matcher{cv::DescriptorMatcher::create((cv::DescriptorMatcher::MatcherType)type)}; KS_CATCH(nullptr) }
+void ks_matcher_free(void* m) { delete static_cast<Matcher*>(m); }
+// knnMatch; results as flat arrays: for query row i, `k` entries (count[i] of them valid).
+int ks_knn_match(void* m, void* q, void* t, int k, int* count, int* qidx, int* tidx, int* imgidx, float* dist) {
+    KS_TRY
+    std::vector<std::vector<cv::DMatch>> out;
+    static_cast<Matcher*>(m)->p->knnMatch(*static_cast<cv::Mat*>(q), *static_cast<cv::Mat*>(t), out, k);
+    for (size_t i = 0; i < out.size(); i++) {
+        count[i] = (int)out[i].size();
+        for (size_t j = 0; j < out[i].size() && (int)j < k; j++) {
+            size_t a = i * k + j;
+            qidx[a] = out[i][j].queryIdx; tidx[a] = out[i][j].trainIdx; imgidx[a] = out[i][j].imgIdx; dist[a] = out[i][j].distance;
+        }
+    }
+    return (int)out.size();
+    KS_CATCH(-1)
+}
+}

@@ -1,0 +1,192 @@
+"""``ksapr-export unity --simulate``: run the bundle's own C# pipeline under mono on native OpenCV and
+the Python reference on the same frames; report agreement, match-count differences, the APR input
+difference and per-stage timings of both.
+
+The C# that runs is the bundle's (``Assets/KSAPR/Scripts/KsAprPipeline.cs``, ``KsAprDatabase.cs``,
+``KsAprRetrieval.cs``), compiled with ``sim/OpenCVForUnityShim.cs`` (OpenCV for Unity 3.x's API on
+native OpenCV through ``libksapr_cv_shim.so``) and the driver ``sim/KsAprSimulate.cs``, which feeds APR
+poses from a pose file (the pose-source seam).  Needs Debian's mono-mcs, mono-runtime, g++ and
+libopencv-dev (``.ci/run`` installs them).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ksapr.errors import BundleError
+
+HERE = Path(__file__).parent
+SIM = HERE / "sim"
+CACHE = Path(tempfile.gettempdir()) / "ksapr-simulate"
+STAGES = ("frame_source", "apr_preprocess", "apr", "retrieve", "feature_preprocess", "query_features", "db_features",
+          "match", "total")  # fmt: skip
+PY_STAGES = {"frame_source": "decode"}  # C# name → Python name where they differ
+
+
+@dataclass
+class SimulationReport:
+    n: int
+    mode: str
+    agree: float  # share of frames with the same keyframe decision
+    match_rel_diff_p50: float
+    match_rel_diff_p90: float
+    keyframe_ratio: float  # C#
+    python_keyframe_ratio: float
+    native_opencv: str
+    csharp_config: dict  # every parameter as the C# read it from the bundle
+    apr_input_max_abs_diff: float  # C# vs Python APR input tensor, in [0, 1] units
+    csharp_ms: dict  # per-stage medians
+    python_ms: dict
+    csharp_added_ms: float  # median of total − APR branch (apr_preprocess + apr): what KS adds on the device
+    frames: list = field(default_factory=list)  # per frame: name, C# and Python decision / matches
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _tools() -> dict:
+    tools = {t: shutil.which(t) for t in ("mcs", "mono", "g++", "pkg-config")}
+    missing = [t for t, p in tools.items() if p is None]
+    if missing:
+        raise BundleError(
+            f"--simulate needs {', '.join(missing)} (apt-get install mono-mcs mono-runtime g++ libopencv-dev pkg-config)"
+        )
+    r = subprocess.run(["pkg-config", "--cflags", "--libs", "opencv4"], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise BundleError(
+            "--simulate needs native OpenCV for C++ (apt-get install libopencv-dev): pkg-config finds no opencv4"
+        )
+    tools["opencv_flags"] = r.stdout.split()
+    return tools
+
+
+def _digest(*paths: Path) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def build(bundle: Path) -> tuple[Path, Path]:
+    """(folder holding libksapr_cv_shim.so, KsAprSimulate.exe built from the bundle's scripts)."""
+    tools = _tools()
+    scripts = bundle / "Assets" / "KSAPR" / "Scripts"
+    srcs = [scripts / n for n in ("KsAprDatabase.cs", "KsAprRetrieval.cs", "KsAprPipeline.cs")]
+    for s in srcs:
+        if not s.is_file():
+            raise BundleError(f"{bundle}: the bundle lacks {s.relative_to(bundle)}; rebuild it with this ksapr")
+    shim_src = SIM / "ksapr_cv_shim.cpp"
+    libdir = CACHE / f"shim-{_digest(shim_src)}"
+    lib = libdir / "libksapr_cv_shim.so"
+    if not lib.is_file():
+        libdir.mkdir(parents=True, exist_ok=True)
+        tmp = libdir / f".lib.{os.getpid()}.so"
+        r = subprocess.run([tools["g++"], "-O2", "-shared", "-fPIC", str(shim_src), *tools["opencv_flags"], "-o", str(tmp)],
+                           capture_output=True, text=True)  # fmt: skip
+        if r.returncode != 0:
+            raise BundleError(f"building the OpenCV shim failed: {(r.stdout + r.stderr).strip()[-400:]}")
+        tmp.replace(lib)
+    cs = [SIM / "KsAprSimulate.cs", SIM / "OpenCVForUnityShim.cs", *srcs]
+    exe = CACHE / f"sim-{_digest(*cs)}.exe"
+    if not exe.is_file():
+        CACHE.mkdir(parents=True, exist_ok=True)
+        tmp = exe.with_name(f".{exe.name}.{os.getpid()}")
+        r = subprocess.run(
+            [tools["mcs"], "-nologo", "-optimize+", f"-out:{tmp}", *map(str, cs)], capture_output=True, text=True
+        )
+        if r.returncode != 0:
+            raise BundleError(
+                f"the bundle's C# does not compile against the shim: {(r.stdout + r.stderr).strip()[-600:]}"
+            )
+        tmp.replace(exe)
+    return libdir, exe
+
+
+def _medians(rows, key: str, stages, rename=None) -> dict:
+    out = {}
+    for s in stages:
+        vals = [r[key].get((rename or {}).get(s, s)) for r in rows]
+        vals = [v for v in vals if v is not None]
+        if vals:
+            out[s] = float(np.median(vals))
+    return out
+
+
+def simulate(bundle: str, pred: str, image_root: str, mode: str = "fast", dump_n: int = 5) -> SimulationReport:
+    import cv2
+
+    from ksapr.posefile import read_poses
+    from ksapr.runtime.apr import PreprocessRule
+    from ksapr.runtime.selector import KeyframeSelector, SelectorOptions
+    from ksapr.unity_bridge.bundle import _read_manifest
+
+    if mode not in ("paper", "fast"):
+        raise BundleError(f"--mode must be paper or fast, got {mode!r}")
+    root = Path(bundle)
+    mpath, man = _read_manifest(root)
+    db = mpath.parent / "database.ksdb"
+    poses = read_poses(pred)
+    libdir, exe = build(root)
+    with tempfile.TemporaryDirectory(prefix="ksapr-sim-") as dump:
+        env = {**os.environ, "LD_LIBRARY_PATH": f"{libdir}:{os.environ.get('LD_LIBRARY_PATH', '')}"}
+        argv = [
+            shutil.which("mono"),
+            str(exe),
+            str(db),
+            str(mpath),
+            str(pred),
+            str(image_root),
+            mode,
+            dump,
+            str(dump_n),
+        ]
+        r = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=3600)
+        if r.returncode != 0:
+            raise BundleError(f"the C# pipeline failed (exit {r.returncode}): {(r.stderr or r.stdout).strip()[-600:]}")
+        lines = [json.loads(ln) for ln in r.stdout.splitlines() if ln.strip()]
+        native, cs_config = lines[0]["native_opencv"], lines[0]["config"]
+        cs = lines[1:]
+        pre = man["model"]["preprocess"]
+        rule = PreprocessRule(pre["rule"], tuple(pre["size"]), int(pre.get("short_side", 0)))
+        diffs = []
+        for k in range(min(dump_n, len(cs))):
+            x = np.fromfile(Path(dump) / f"{k}.f32", dtype=np.float32)
+            img = cv2.imread(str(Path(image_root) / cs[k]["name"]), cv2.IMREAD_COLOR)  # the same decoded pixels
+            diffs.append(float(np.abs(x - rule.apply(img).ravel()).max()))
+    with KeyframeSelector(SelectorOptions(db, predictions=poses, mode=mode)) as sel:
+        py = [sel.process_file(Path(image_root) / n, n) for n in poses.names]
+    if [c["name"] for c in cs] != [p.name for p in py]:
+        raise BundleError("the C# and Python runs saw different frames")
+    rel = [abs((c["matches"] or 0) - (p.matches or 0)) / max(1, p.matches or 0) for c, p in zip(cs, py)]
+    agree = float(np.mean([c["keyframe"] == p.keyframe for c, p in zip(cs, py)]))
+    added = [
+        c["ms"]["total"] - c["ms"].get("apr_preprocess", 0) - c["ms"].get("apr", 0) for c in cs if "total" in c["ms"]
+    ]
+    frames = [{"name": c["name"], "csharp": {k: c[k] for k in ("keyframe", "reason", "matches", "db_index")},
+               "python": {"keyframe": p.keyframe, "reason": str(p.reason), "matches": p.matches, "db_index": p.db_index}}
+              for c, p in zip(cs, py)]  # fmt: skip
+    return SimulationReport(
+        n=len(cs),
+        mode=mode,
+        agree=agree,
+        match_rel_diff_p50=float(np.percentile(rel, 50)),
+        match_rel_diff_p90=float(np.percentile(rel, 90)),
+        keyframe_ratio=float(np.mean([c["keyframe"] for c in cs])),
+        python_keyframe_ratio=float(np.mean([p.keyframe for p in py])),
+        native_opencv=native,
+        csharp_config=cs_config,
+        apr_input_max_abs_diff=max(diffs) if diffs else float("nan"),
+        csharp_ms=_medians(cs, "ms", STAGES),
+        python_ms=_medians([{"t": p.timings} for p in py], "t", STAGES, PY_STAGES),
+        csharp_added_ms=float(np.median(added)) if added else float("nan"),
+        frames=frames,
+    )

@@ -1,0 +1,178 @@
+"""The bundle's C# pipeline executed under mono on native OpenCV (``ksapr-export unity --simulate``),
+checked against the Python reference on the same frames."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+from synth import make_7scenes, make_pose_onnx
+
+from ksapr.datasets import load_dataset
+from ksapr.export.cli import main as export_main
+from ksapr.export.dbpack import PackOptions, pack_dataset
+from ksapr.posefile import PoseSet, write_poses
+from ksapr.runtime import open_database
+from ksapr.runtime.features import FeatureOptions
+
+
+@pytest.fixture
+def sim_tools():
+    from conftest import need_tools
+
+    need_tools("mcs", "mono", "g++", "pkg-config")
+
+
+def _with_rule(src, dst, rule: dict):
+    m = onnx.load(str(src))
+    for e in m.metadata_props:
+        if e.key == "ksapr.preprocess":
+            e.value = json.dumps(rule)
+    onnx.save(m, str(dst))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def odd(tmp_path_factory):
+    """A database packed with non-default parameters everywhere, and its test frames' true poses."""
+    d = tmp_path_factory.mktemp("sim")
+    root = make_7scenes(d / "s", n=6)
+    feats = FeatureOptions(resize=320, crop=300, max_features=500, n_octave_layers=4, contrast_threshold=0.03,
+                           edge_threshold=8.0, sigma=1.5)  # fmt: skip
+    pack_dataset(
+        load_dataset(root), d / "odd.ksdb", PackOptions(features=feats, d_th=0.45, gamma=17, ratio=0.6, progress=False)
+    )
+    test = load_dataset(root, split="test").poses
+    write_poses(d / "gt.txt", test)
+    far = PoseSet(test.names, test.t + 5.0, test.q)
+    write_poses(d / "far.txt", far)
+    return d, root
+
+
+@pytest.mark.usefixtures("sim_tools", "mono")
+@pytest.mark.parametrize(
+    "rule",
+    [{"rule": "resize", "size": [48, 64]}, {"rule": "resize_short_center_crop", "size": [56, 48], "short_side": 63},
+     {"rule": "resize", "size": [400, 500]}],  # enlarging: INTER_LINEAR
+    ids=["resize", "short_side_crop", "enlarge"],
+)  # fmt: skip
+def test_csharp_reads_every_parameter_and_runs_the_reference(odd, tmp_path, capsys, rule):
+    d, root = odd
+    model = _with_rule(
+        make_pose_onnx(tmp_path / "m0.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32)), tmp_path / "m.onnx", rule
+    )
+    b = tmp_path / "b"
+    assert export_main(["unity", "--model", str(model), "--db", str(d / "odd.ksdb"), "--out", str(b)]) == 0
+    for mode in ("paper", "fast"):
+        capsys.readouterr()
+        argv = [
+            "unity",
+            "--simulate",
+            str(b),
+            "--pred",
+            str(d / "gt.txt"),
+            "--image-root",
+            str(root),
+            "--mode",
+            mode,
+            "--json",
+        ]
+        assert export_main(argv) == 0
+        r = json.loads(capsys.readouterr().out)
+        with open_database(d / "odd.ksdb") as db:
+            f, p = db.feature_options, db.params
+        want = {"d_th": p.d_th, "gamma": p.gamma, "ratio": p.ratio, "resize": f.resize, "crop": f.crop,
+                "max_features": f.max_features, "n_octave_layers": f.n_octave_layers,
+                "contrast_threshold": f.contrast_threshold, "edge_threshold": f.edge_threshold, "sigma": f.sigma,
+                "input_size": rule["size"], "rule": rule["rule"], "short_side": rule.get("short_side", 0),
+                "color_order": "RGB"}  # fmt: skip
+        assert r["csharp_config"] == want
+        assert r["mode"] == mode and r["n"] == 6
+        assert r["agree"] == 1.0
+        assert [f["csharp"]["db_index"] for f in r["frames"]] == [f["python"]["db_index"] for f in r["frames"]]
+        assert r["match_rel_diff_p50"] <= 0.03
+        assert r["apr_input_max_abs_diff"] <= 1 / 255
+        assert r["keyframe_ratio"] > 0 and r["native_opencv"]
+        assert {"total", "apr", "retrieve", "query_features", "match"} <= set(r["csharp_ms"])
+    capsys.readouterr()
+    argv = ["unity", "--simulate", str(b), "--pred", str(d / "far.txt"), "--image-root", str(root), "--json"]
+    assert export_main(argv) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["keyframe_ratio"] == 0 and {f["csharp"]["reason"] for f in r["frames"]} == {"no_candidate"}
+
+
+def test_simulate_without_tools_is_one_line(odd, tmp_path, capsys, monkeypatch):
+    import shutil as sh
+
+    d, root = odd
+    model = make_pose_onnx(tmp_path / "m.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32))
+    b = tmp_path / "b"
+    assert export_main(["unity", "--model", str(model), "--db", str(d / "odd.ksdb"), "--out", str(b)]) == 0
+    real = sh.which
+    monkeypatch.setattr("shutil.which", lambda t: None if t == "mono" else real(t))
+    capsys.readouterr()
+    argv = ["unity", "--simulate", str(b), "--pred", str(d / "gt.txt"), "--image-root", str(root)]
+    assert export_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "mono" in err[0]
+
+
+@pytest.mark.usefixtures("sim_tools", "mono")
+def test_fox_photos_csharp_matches_python(shared_data, tmp_path, capsys):
+    """The must-show split: every 5th existing photo (sorted by name) a query, the other 40 the database."""
+    pytest.importorskip("torch", reason="torch exports the PoseNet model")
+    ds = load_dataset(shared_data / "fox")
+    order = np.argsort(ds.names)
+    q = [int(i) for k, i in enumerate(order) if k % 5 == 0]
+    t = [int(i) for k, i in enumerate(order) if k % 5 != 0]
+    write_poses(tmp_path / "train.txt", ds.poses.subset(t))
+    gt = ds.poses.subset(q)
+    write_poses(tmp_path / "gt.txt", gt)
+    v = np.random.default_rng(0).normal(size=(len(q), 3))
+    write_poses(
+        tmp_path / "disp.txt", PoseSet(gt.names, gt.t + 2.0 * v / np.linalg.norm(v, axis=1, keepdims=True), gt.q)
+    )
+    fox = str(shared_data / "fox")
+    assert export_main(["db", "--dataset", fox, "--layout", "posefile", "--poses", str(tmp_path / "train.txt"),
+                        "--out", str(tmp_path / "fox.ksdb"), "--dth", "1.0", "--gamma", "30", "--quiet"]) == 0  # fmt: skip
+    assert (
+        export_main(
+            [
+                "model",
+                "posenet-resnet34",
+                "--weights",
+                "random",
+                "--out",
+                str(tmp_path / "pn.onnx"),
+                "--quiet",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    assert (
+        export_main(
+            [
+                "unity",
+                "--model",
+                str(tmp_path / "pn.onnx"),
+                "--db",
+                str(tmp_path / "fox.ksdb"),
+                "--out",
+                str(tmp_path / "b"),
+            ]
+        )
+        == 0
+    )
+    for mode in ("paper", "fast"):
+        for case, lo, hi in (("gt", 0.8, 1.0), ("disp", 0.0, 0.3)):
+            capsys.readouterr()
+            argv = ["unity", "--simulate", str(tmp_path / "b"), "--pred", str(tmp_path / f"{case}.txt"), "--image-root",
+                    fox, "--mode", mode, "--json"]  # fmt: skip
+            assert export_main(argv) == 0
+            r = json.loads(capsys.readouterr().out)
+            assert lo <= r["keyframe_ratio"] <= hi, (mode, case, r["keyframe_ratio"])
+            assert r["agree"] >= 0.98 and r["match_rel_diff_p50"] <= 0.03
+            assert r["apr_input_max_abs_diff"] <= 1 / 255
