@@ -51,6 +51,9 @@ def test_bench_smoke_structure_and_finite_ratios(setup, tmp_path, capsys):
         assert r["end_to_end"][m]["fps"] > 0
     assert math.isfinite(r["added_latency_ratio"]) and r["decisions_agree"] == 1.0
     assert {"gemm_peak_gflops", "apr_gflops", "apr_gflop_count"} <= set(r) and r["skipped_frames"] == 0
+    assert {"ort", "cv", "overlap", "source"} <= set(r["split"]) and r["threads"]["fast"]["ort"] == r["split"]["ort"]
+    assert {"apr_work_ms", "query_branch_work_ms", "match_ms", "cores", "added_ms"} <= set(r["floor"])
+    assert "fast_added_over_floor" in r and "no_candidate_carryover_ms" in r and r["frame_source"]["n"] > 0
     assert r["matcher"]["counts_equal"] == 1.0
     assert {"onnxruntime", "opencv", "cpu", "threads"} <= set(r["env"])
     assert (out / "bench.md").read_text().startswith("# ksapr-bench report")

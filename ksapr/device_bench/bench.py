@@ -8,6 +8,7 @@ run alone (decode + preprocess + inference, all threads) on the same frames in t
 
 from __future__ import annotations
 
+import itertools
 import os
 import platform
 import time
@@ -52,6 +53,11 @@ class BenchOptions:
     sweep: bool = False
     progress: bool = True
     thread_splits: dict | None = None  # mode → (ort, cv) override
+    # "camera": frames decoded outside the timed pipeline (reported as frame_source), as a phone's
+    # camera hands over pixels; "file": each mode decodes the file itself (inside its timings).
+    frame_source: str = "camera"
+    # every k-th frame's pose moved far from the database (no candidate), for no_candidate_carryover_ms
+    mix_no_candidate: int = 0
 
     def __post_init__(self):
         if not 1 <= self.frames <= 100_000:
@@ -60,6 +66,10 @@ class BenchOptions:
             raise KsaprError(f"--warmup must be in 0..10000, got {self.warmup}")
         if not 1 <= self.threads <= 256:
             raise KsaprError(f"--threads must be in 1..256, got {self.threads}")
+        if self.frame_source not in ("camera", "file"):
+            raise KsaprError(f"--frame-source must be camera or file, got {self.frame_source!r}")
+        if self.mix_no_candidate < 0:
+            raise KsaprError(f"--mix-no-candidate must be >= 0, got {self.mix_no_candidate}")
 
 
 @dataclass
@@ -84,6 +94,11 @@ class BenchReport:
     gemm_peak_gflops: float | None = None
     apr_share_of_peak: float | None = None
     sweep: dict | None = None
+    frame_source: dict | None = None  # camera-like source: decode ms (outside the timed pipeline)
+    split: dict | None = None  # the fast mode's thread split (ksapr.runtime.threads.SplitChoice)
+    floor: dict | None = None  # the CPU-work floor of fast's added latency, with its parts
+    fast_added_over_floor: float | None = None
+    no_candidate_carryover_ms: float | None = None
     skipped_frames: int = 0  # unreadable frames, not timed
     skipped_examples: dict = field(default_factory=dict)  # name → why (first five)
 
@@ -156,13 +171,30 @@ def run_bench(o: BenchOptions) -> BenchReport:
         db.close()
 
 
+def _mixed_predictions(pred: PoseSet | None, names: list[str], db, every: int) -> tuple[PoseSet | None, set[str]]:
+    """``pred`` with every ``every``-th frame's position moved 1000 × d_th away (no candidate)."""
+    if pred is None or every <= 0:
+        return pred, set()
+    t = pred.t.copy()
+    far = set()
+    idx = pred.index()
+    for k, n in enumerate(dict.fromkeys(names)):
+        if k % every == every - 1 and n in idx:
+            t[idx[n]] += 1000.0 * db.params.d_th
+            far.add(n)
+    return PoseSet(pred.names, t, pred.q, pred.source), far
+
+
 def _run_bench(o: BenchOptions, db) -> BenchReport:
+    from ksapr.runtime.selector import CameraFrame
+
     frames = _frames(o, db)
     if not frames:
         raise KsaprError("no frames")
     pred = read_poses(o.pred) if isinstance(o.pred, (str, os.PathLike)) else o.pred
     n_total = o.warmup + o.frames
     frames = [frames[i % len(frames)] for i in range(n_total)]
+    camera = o.frame_source == "camera" or any(f[1] is None for f in frames)
     sels = {}
     for m in o.modes:
         ort_t, cv_t = (o.thread_splits or {}).get(m, (None, None))
@@ -178,13 +210,22 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
     else:
         apr = OnnxApr(o.model, o.threads)
     results = {m: [] for m in o.modes}
-    apr_alone = []
+    apr_alone, source_ms = [], []
     order = (["apr"] if apr else []) + list(o.modes)
     skipped: dict[str, str] = {}  # unreadable frames: not timed, counted and named in the report
     try:
         for k, (name, path, load) in enumerate(tqdm(frames, desc="ksapr-bench", unit="frame", disable=not o.progress)):
             if name in skipped:
                 continue
+            frame = None
+            if camera:  # the camera hands over pixels: decoding is the frame source's, outside the pipeline
+                t0 = time.perf_counter()
+                try:
+                    frame = CameraFrame(name, read_image(path) if path is not None else load())
+                except KsaprError as e:
+                    skipped[name] = str(e)
+                    continue
+                source_ms.append(1e3 * (time.perf_counter() - t0))
             rot = order[k % len(order) :] + order[: k % len(order)]  # rotate who goes first
             got: dict = {}
             for m in rot:
@@ -192,14 +233,17 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
                     cv2.setNumThreads(o.threads)
                     t0 = time.perf_counter()
                     try:
-                        img = apr.decode(path) if path is not None else load()
+                        img = frame.bgr if frame is not None else (apr.decode(path) if path is not None else load())
                     except KsaprError as e:
                         skipped[name] = str(e)
                         break
                     apr.infer(apr.preprocess(img))
                     got["apr"] = 1e3 * (time.perf_counter() - t0)
                     continue
-                r = sels[m].process_file(path, name) if path is not None else _process_decoded(sels[m], load, name)
+                if frame is not None:
+                    r = sels[m].process_frame(frame)
+                else:
+                    r = sels[m].process_file(path, name) if path is not None else _process_decoded(sels[m], load, name)
                 if r.reason == "bad_image":
                     skipped[name] = r.error or "bad image"
                     break
@@ -250,6 +294,16 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
         }
         if {"paper", "fast"} <= set(results) and rep.added_latency["paper"] > 0:
             rep.added_latency_ratio = rep.added_latency["fast"] / rep.added_latency["paper"]
+    if source_ms:
+        rep.frame_source = stats(source_ms, (90,))
+    if "fast" in sels:
+        rep.split = sels["fast"].split.to_dict()
+    if results.get("fast") and o.model and rep.added_latency:
+        rep.floor = cpu_floor(o.model, db, results["fast"], frames, o.threads, float(np.median(apr_alone)))
+        if rep.floor["added_ms"] > 0:
+            rep.fast_added_over_floor = rep.added_latency["fast"] / rep.floor["added_ms"]
+    if o.mix_no_candidate and pred is not None and "fast" in o.modes:
+        rep.no_candidate_carryover_ms = _carryover_run(o, db, pred, frames, camera)
     if o.model:
         sec = model_section(o.model, o.threads, apr)  # the all-threads session already loaded
         rep.model = sec.pop("model")
@@ -258,6 +312,66 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
     if o.sweep:
         rep.sweep = sweeps(db, o.threads)
     return rep
+
+
+def _carryover_run(o: BenchOptions, db, pred: PoseSet, frames, camera: bool) -> float | None:
+    """A separate fast-mode stream in which every ``mix_no_candidate``-th frame has no candidate (its pose
+    moved far from the database), so the main figures stay those of the unmixed stream."""
+    from ksapr.runtime.selector import CameraFrame
+
+    mixed, _ = _mixed_predictions(pred, [f[0] for f in frames], db, o.mix_no_candidate)
+    ort_t, cv_t = (o.thread_splits or {}).get("fast", (None, None))
+    rs = []
+    with KeyframeSelector(SelectorOptions(db, model=o.model, predictions=mixed, mode="fast", threads=o.threads,
+                                          ort_threads=ort_t, cv_threads=cv_t)) as sel:  # fmt: skip
+        for name, path, load in frames:
+            try:
+                if camera:
+                    r = sel.process_frame(CameraFrame(name, read_image(path) if path is not None else load()))
+                else:
+                    r = sel.process_file(path, name) if path is not None else _process_decoded(sel, load, name)
+            except KsaprError:
+                continue
+            rs.append(r)
+    return carryover_ms(rs[o.warmup :])
+
+
+def carryover_ms(rs: list[FrameResult]) -> float | None:
+    """Median total of frames that follow a no-candidate frame − median total of frames that follow a
+    verified frame (keyframe or few_matches): what a useless speculation costs the next frame."""
+    after_nc = [b.timings["total"] for a, b in itertools.pairwise(rs) if a.reason == "no_candidate"]
+    after_ok = [b.timings["total"] for a, b in itertools.pairwise(rs) if a.reason in ("keyframe", "few_matches")]
+    if not after_nc or not after_ok:
+        return None
+    return float(np.median(after_nc) - np.median(after_ok))
+
+
+def cpu_floor(model: str, db, fast: list[FrameResult], frames, threads: int, apr_alone_ms: float) -> dict:
+    """The CPU-work floor of fast's added latency: (APR work + query-branch work + match) spread over
+    the cores, minus the APR alone.  Work = single-thread time (no parallel overhead), measured here
+    on the bench's own frames: APR preprocess + inference with 1 onnxruntime thread; feature
+    preprocessing + SIFT with 1 OpenCV thread; the match as fast ran it."""
+    from ksapr.runtime.features import FeatureExtractor, preprocess
+
+    cores = min(threads, os.cpu_count() or threads)
+    apr1 = OnnxApr(model, 1)
+    ex = FeatureExtractor(db.feature_options)
+    imgs = []
+    for _name, path, load in frames[:5]:
+        try:
+            imgs.append(read_image(path) if path is not None else load())
+        except KsaprError:
+            continue
+    cv2.setNumThreads(1)
+    aprs = {str(i): (lambda im=im: apr1.infer(apr1.preprocess(im))) for i, im in enumerate(imgs)}
+    branches = {str(i): (lambda im=im: ex(preprocess(im, db.feature_options))) for i, im in enumerate(imgs)}
+    apr_ms = float(np.median(list(interleaved_ms(aprs, 5).values())))
+    branch_ms = float(np.median(list(interleaved_ms(branches, 5).values())))
+    match = [r.timings["match"] for r in fast if "match" in r.timings]
+    match_ms = float(np.median(match)) if match else 0.0
+    total = (apr_ms + branch_ms + match_ms) / cores
+    return {"apr_work_ms": apr_ms, "query_branch_work_ms": branch_ms, "match_ms": match_ms, "cores": cores,
+            "total_ms": total, "apr_alone_ms": apr_alone_ms, "added_ms": total - apr_alone_ms}  # fmt: skip
 
 
 def matcher_comparison(db, threads, pairs: int = 20, repeat: int = 5) -> dict:

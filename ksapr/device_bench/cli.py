@@ -22,6 +22,18 @@ def parser():
     add_threads(p)
     p.add_argument("--mode", default="both", choices=["paper", "fast", "both"], help="which pipeline(s) to profile")
     p.add_argument("--sweep", action="store_true", help="retrieval / matching / SIFT scaling tables (+ PNG plots)")
+    p.add_argument(
+        "--frame-source",
+        default="camera",
+        choices=["camera", "file"],
+        help="camera: frames decoded outside the timed pipeline (as a phone's camera hands over pixels); file: each mode decodes",
+    )
+    p.add_argument(
+        "--mix-no-candidate",
+        type=int,
+        default=3,
+        help="move every N-th frame's pose far from the database (with --pred) to measure no_candidate_carryover_ms; 0: off",
+    )
     p.add_argument("--out", help="report folder: bench.md, bench.json (and plots) are written there")
     add_json(p, "the report")
     add_quiet(p)
@@ -37,7 +49,8 @@ def main(argv=None) -> int:
     modes = ("paper", "fast") if a.mode == "both" else (a.mode,)
     check_output(a.out, "bench", (a.db, a.model, a.pred))  # before the run: never clobber what is not ours
     o = BenchOptions(a.db, a.model, a.pred, a.image_root, a.frames, a.warmup, a.threads, modes, a.sweep,
-                     progress=not (a.json or a.quiet))  # fmt: skip
+                     progress=not (a.json or a.quiet), frame_source=a.frame_source,
+                     mix_no_candidate=a.mix_no_candidate)  # fmt: skip
     r = run_bench(o)
     files = write_reports(r, a.out) if a.out else []
     if a.json:

@@ -58,6 +58,21 @@ def summary_lines(r) -> list[str]:
             )
         if "added_latency_ratio" in r:
             out.append(f"added_latency_ratio (fast ÷ paper): {r['added_latency_ratio']:.3f}")
+    if r.get("split"):
+        sp = r["split"]
+        cand = ", ".join(f"{k} {v:.1f}" for k, v in sp.get("candidates_ms", {}).items())
+        out.append(f"fast thread split: ORT {sp['ort']} / OpenCV {sp['cv']}, {'overlapped' if sp['overlap'] else 'sequential'} "
+                   f"({sp['source']}{'; measured ms: ' + cand if cand else ''})")  # fmt: skip
+    if r.get("floor"):
+        f = r["floor"]
+        out.append(f"CPU-work floor of the added latency: ({f['apr_work_ms']:.1f} APR + {f['query_branch_work_ms']:.1f} query "
+                   f"branch + {f['match_ms']:.2f} match) / {f['cores']} cores − {f['apr_alone_ms']:.1f} APR alone = "
+                   f"{f['added_ms']:.1f} ms; fast_added_over_floor {r.get('fast_added_over_floor') or float('nan'):.2f}")  # fmt: skip
+    if r.get("no_candidate_carryover_ms") is not None:
+        out.append(f"no_candidate_carryover_ms (fast; after a no-candidate frame vs after a verified one): "
+                   f"{r['no_candidate_carryover_ms']:.2f}")  # fmt: skip
+    if r.get("frame_source"):
+        out.append(f"frame source: decoding outside the timed pipeline, {r['frame_source']['median']:.2f} ms median")
     if r.get("decisions_agree") is not None:
         out.append(f"paper and fast agree on {100 * r['decisions_agree']:.1f}% of keyframe decisions")
     mt = r.get("matcher")

@@ -22,6 +22,8 @@ _EXPORTS = {
     "KeyframeSelector": "selector",
     "SelectorOptions": "selector",
     "FrameResult": "selector",
+    "CameraFrame": "selector",
+    "SplitChoice": "threads",
     "Mode": "selector",
     "Reason": "selector",
     "STAGES": "selector",

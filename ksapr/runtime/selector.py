@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import KW_ONLY, asdict, dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -34,6 +33,7 @@ from ksapr.runtime.database import Database, open_database
 from ksapr.runtime.features import FeatureExtractor, preprocess
 from ksapr.runtime.matching import BFMatcher, GemmMatcher
 from ksapr.runtime.retrieval import PoseRetriever, RetrievalOptions
+from ksapr.runtime.threads import Speculation, SplitChoice, choose_split
 
 STAGES = (
     "decode",
@@ -110,6 +110,9 @@ class SelectorOptions:
     cv_threads: int | None = None
     quat_distance: str = "euclidean"
     allow_convention_mismatch: bool = False
+    # fast mode with a model: measure (or load from the cache) the fastest thread split at start-up
+    # (ksapr.runtime.threads); ignored when ort_threads / cv_threads are given.
+    auto_split: bool = True
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -124,6 +127,26 @@ class SelectorOptions:
             if v is not None and not 1 <= v <= 256:
                 raise KsaprError(f"{k} must be in 1..256, got {v}")
         DEFAULT_PARAMS.override(self.d_th, self.gamma, self.ratio)  # overrides are range-checked here
+
+
+@dataclass
+class CameraFrame:
+    """A frame as a camera hands it over: decoded pixels, no file.  ``bgr``: uint8 colour for the APR;
+    ``luma``: the uint8 Y plane (gray), used as the SIFT input when given (no colour conversion)."""
+
+    name: str
+    bgr: np.ndarray | None = None
+    luma: np.ndarray | None = None
+
+    @classmethod
+    def from_file(cls, path, name: str | None = None, luma: bool = False) -> CameraFrame:
+        """Decode a file outside the timed pipeline (the bench's ``frame_source``)."""
+        from ksapr.imageio import read_image
+
+        bgr = read_image(path)
+        return cls(
+            name if name is not None else Path(path).name, bgr, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if luma else None
+        )
 
 
 @dataclass
@@ -165,7 +188,10 @@ class KeyframeSelector:
         ort_t, cv_t = THREAD_SPLITS[o.mode](o.threads)
         self.ort_threads = o.ort_threads or ort_t
         self.cv_threads = o.cv_threads or cv_t
-        cv2.setNumThreads(self.cv_threads)
+        explicit = o.ort_threads is not None or o.cv_threads is not None
+        self.split = SplitChoice(
+            self.ort_threads, self.cv_threads, o.mode == Mode.FAST, "explicit" if explicit else "default"
+        )
         self.retriever = PoseRetriever(
             self.db.positions, self.db.rotations, RetrievalOptions(self.d_th, o.quat_distance)
         )
@@ -174,7 +200,13 @@ class KeyframeSelector:
         self._db_sift = FeatureExtractor(self.feature_options)
         self.replay = PoseFileApr(o.predictions) if o.predictions is not None else None
         if o.model is not None:
-            self.apr = OnnxApr(o.model, self.ort_threads)
+            if o.mode == Mode.FAST and o.auto_split and not explicit:
+                self.split, self.apr = choose_split(
+                    o.model, o.threads, lambda n: OnnxApr(o.model, n), self.feature_options
+                )
+                self.ort_threads, self.cv_threads = self.split.ort, self.split.cv
+            else:
+                self.apr = OnnxApr(o.model, self.ort_threads)
             if self.replay is None:
                 check_conventions(
                     self.apr.info.conventions(), self.db.metadata, allow_mismatch=o.allow_convention_mismatch
@@ -184,7 +216,10 @@ class KeyframeSelector:
         self.use_db_features = o.mode == Mode.FAST and self.db.has_features
         # The match runs after the APR and the query SIFT are done: it may use the whole budget.
         self.matcher = BFMatcher() if o.mode == Mode.PAPER else GemmMatcher(o.threads)
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="ksapr-sift") if o.mode == Mode.FAST else None
+        # Speculative query SIFT (fast, overlapped split, an ONNX APR to overlap with): a thread per frame.
+        self._speculate = o.mode == Mode.FAST and self.split.overlap and isinstance(self.apr, OnnxApr)
+        self._last_speculation: Speculation | None = None
+        cv2.setNumThreads(self.cv_threads)
         self.matcher.count(np.zeros((2, 128), np.uint8), np.ones((2, 128), np.uint8), 0.7)  # warm-up
 
     # -- per frame --------------------------------------------------------------------------------
@@ -224,9 +259,9 @@ class KeyframeSelector:
         t0 = _now()
         onnx = isinstance(self.apr, OnnxApr)
         pending = None
-        if onnx and self._pool is not None:
+        if self._speculate:
             ftm: dict[str, float] = {}
-            pending = (self._pool.submit(self._query_features, str(path), ftm), ftm)
+            pending = (self._spawn(self._query_features, str(path), ftm), ftm)
         try:
             img = self.apr.decode(path) if onnx else read_image(path)
             err = None
@@ -235,13 +270,27 @@ class KeyframeSelector:
         dt = 1e3 * (_now() - t0)
         if img is None:
             if pending is not None:
-                pending[0].cancel()
+                pending[0].abandon()
             return FrameResult(name, False, Reason.BAD_IMAGE, timings={"decode": dt, "total": dt}, error=err)
         return self._guarded(img, name, t0, {"decode": dt}, pending, str(path) if onnx else None)
 
     def process(self, image: np.ndarray, name: str) -> FrameResult:
         """One decoded frame (uint8 BGR or gray image).  Never raises on bad frame data."""
         return self._guarded(image, name, _now(), {}, None, None)
+
+    def process_frame(self, frame: CameraFrame) -> FrameResult:
+        """A camera-like frame: decoded pixels, as the phone's camera hands them over (so the timed
+        pipeline starts where the phone's does).  ``luma`` (the Y plane), when given, is the SIFT input
+        as is; ``bgr`` (any size) feeds the APR.  Decisions are those of :meth:`process` on the same
+        pixels."""
+        color = frame.bgr if frame.bgr is not None else frame.luma
+        return self._guarded(color, frame.name, _now(), {}, None, frame.luma)
+
+    def _spawn(self, fn, *args) -> Speculation:
+        if self._last_speculation is not None and not self._last_speculation.future.done():
+            self._last_speculation.abandon()  # never reached here normally: a frame's result is awaited or abandoned
+        self._last_speculation = s = Speculation(fn, *args)
+        return s
 
     def _guarded(self, image, name: str, t0: float, tm: dict, pending, features_from) -> FrameResult:
         if cv2.getNumThreads() != self.cv_threads:
@@ -268,13 +317,20 @@ class KeyframeSelector:
             return FrameResult(name, False, Reason.BAD_IMAGE, error=f"expected a uint8 image, got {desc}")
         if pending is not None:
             fut, ftm = pending
-        elif self._pool is not None and not isinstance(self.apr, PoseFileApr):
+        elif self._speculate:
             ftm = {}  # filled by the SIFT thread
-            fut = self._pool.submit(self._query_features, image, ftm)
-        else:  # paper mode, or a pose file: the pose is there at once, no APR to overlap with
+            fut = self._spawn(self._query_features, image if features_from is None else features_from, ftm)
+        else:  # paper mode, a sequential split, or a pose file: SIFT only once there is a candidate
             fut = None
-        out = np.asarray(self._predict(image, name, tm), dtype=np.float64).reshape(-1)
+        try:
+            out = np.asarray(self._predict(image, name, tm), dtype=np.float64).reshape(-1)
+        except BaseException:
+            if fut is not None:
+                fut.abandon()
+            raise
         if out.shape != (7,) or not np.all(np.isfinite(out)) or np.linalg.norm(out[3:]) < 1e-12:
+            if fut is not None:
+                fut.abandon()
             return FrameResult(
                 name, False, Reason.INVALID_POSE, error=f"APR output {out.tolist()[:7]} is not a valid pose"
             )
@@ -284,6 +340,8 @@ class KeyframeSelector:
         j = self.retriever.query(t, q)
         tm["retrieve"] = 1e3 * (_now() - t1)
         if j < 0:
+            if fut is not None:
+                fut.abandon()  # useless now; it cannot be cancelled, so it must not hold up the next frame
             return res  # early exit: nothing to verify against
         res.db_index, res.db_name = j, self.db.names[j]
         if fut is not None:
@@ -310,8 +368,8 @@ class KeyframeSelector:
         return de
 
     def close(self):
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
+        if self._last_speculation is not None:
+            self._last_speculation.join()
         if self._owns_db:
             self.db.close()
 
