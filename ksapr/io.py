@@ -38,8 +38,9 @@ def _kind_of(mode: int) -> str:
     return "not a regular file"
 
 
-def read_bytes_bounded(path: str | os.PathLike, limit: int, what: str = "file", error=InputError) -> bytes:
-    """All bytes of a regular file of at most ``limit`` bytes, or ``error`` naming the file."""
+def open_regular(path: str | os.PathLike, what: str = "file", error=InputError) -> tuple[int, int]:
+    """(fd, size) of a *regular* file, opened read-only and non-blocking (a FIFO or device is refused,
+    never waited on); ``error`` names the file otherwise.  The caller closes ``fd``."""
     p = str(path)
     try:
         fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
@@ -49,12 +50,20 @@ def read_bytes_bounded(path: str | os.PathLike, limit: int, what: str = "file", 
         raise error(f"{p}: is a folder, expected a {what}") from None
     except OSError as e:
         raise error(f"{p}: cannot open {what} ({e.strerror})") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise error(f"{p}: is {_kind_of(st.st_mode)}, expected a regular file ({what})")
+    return fd, st.st_size
+
+
+def read_bytes_bounded(path: str | os.PathLike, limit: int, what: str = "file", error=InputError) -> bytes:
+    """All bytes of a regular file of at most ``limit`` bytes, or ``error`` naming the file."""
+    p = str(path)
+    fd, size = open_regular(p, what, error)
     try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise error(f"{p}: is {_kind_of(st.st_mode)}, expected a regular file ({what})")
-        if st.st_size > limit:
-            raise error(f"{p}: {st.st_size:,} bytes, more than the {limit:,} a {what} may have")
+        if size > limit:
+            raise error(f"{p}: {size:,} bytes, more than the {limit:,} a {what} may have")
         chunks, total = [], 0
         while True:
             b = os.read(fd, min(1 << 20, limit + 1 - total))

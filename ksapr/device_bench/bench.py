@@ -106,14 +106,7 @@ class BenchReport:
         return {k: v for k, v in asdict(self).items() if v is not None or k == "decisions_agree"}
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+from ksapr.runtime.threads import cpu_model  # noqa: E402  (one definition, re-exported here)
 
 
 def gemm_peak_gflops(threads: int, n: int = 1024, repeat: int = 7) -> float:

@@ -15,7 +15,6 @@ import itertools
 import json
 import mmap as _mmap
 import os
-import stat
 import struct
 import zlib
 from dataclasses import asdict, dataclass
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ksapr.errors import DatabaseFormatError, KsaprError
+from ksapr.io import open_regular
 from ksapr.params import KsParams
 from ksapr.schema import FILE_IDENTIFIER, FORMAT_VERSION
 from ksapr.schema import layout as _layout
@@ -153,23 +153,6 @@ class DatabaseInfo:
 MAX_FILE_BYTES = 8 * 1024**3
 
 
-def _open_regular(path: Path):
-    """(fd, size) of a regular file opened read-only and non-blocking (a FIFO never hangs here)."""
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-    except FileNotFoundError:
-        raise DatabaseFormatError(f"{path}: no such database file") from None
-    except IsADirectoryError:
-        raise DatabaseFormatError(f"{path}: is a folder, expected a .ksdb file") from None
-    except OSError as e:
-        raise DatabaseFormatError(f"{path}: cannot open ({e.strerror})") from None
-    st = os.fstat(fd)
-    if not stat.S_ISREG(st.st_mode):
-        os.close(fd)
-        raise DatabaseFormatError(f"{path}: is not a regular file (a FIFO, device or socket); expected a .ksdb file")
-    return fd, st.st_size
-
-
 class Database:
     """An open ``.ksdb``.  Arrays are read-only views into the database's bytes.
 
@@ -183,7 +166,7 @@ class Database:
     def __init__(self, path: str | os.PathLike, mmap: bool = False):
         self.path = Path(path)
         self._fd = None
-        fd, size = _open_regular(self.path)
+        fd, size = open_regular(self.path, "database file (.ksdb)", DatabaseFormatError)
         try:
             if size < 16:
                 raise _fail(f"file is {size} bytes; too small to be a .ksdb", self.path)

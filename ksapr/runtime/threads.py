@@ -85,7 +85,8 @@ def _cache_file() -> Path:
     return Path(base) / "thread_splits.json"
 
 
-def _cpu() -> str:
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or what :mod:`platform` knows."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -105,7 +106,7 @@ def cache_key(model_path, threads: int) -> str:
     with open(model_path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
-    return "|".join([h.hexdigest()[:16], _cpu(), str(os.cpu_count()), str(threads), __version__,
+    return "|".join([h.hexdigest()[:16], cpu_model(), str(os.cpu_count()), str(threads), __version__,
                      onnxruntime.__version__, cv2.__version__])  # fmt: skip
 
 
