@@ -41,5 +41,8 @@ def test_demo_quick_end_to_end(tmp_path):
     assert s["kept"]["n"] > 0
     assert s["kept"]["median_t"] < s["all"]["median_t"]
     # The test sequence that leaves the training area yields (almost) no keyframes.
+    roles = {q: v["role"] for q, v in s["per_test_sequence"].items()}
+    assert roles == {"seq-04": "revisit", "seq-05": "leave", "seq-06": "changed"}
+    assert s["apr_training"]["epochs"] == 20  # the fixed epoch count: a time cap fails loudly instead
     leave = s["per_test_sequence"]["seq-05"]
     assert leave["keyframes"] <= 0.2 * leave["frames"]

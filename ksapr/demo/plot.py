@@ -10,9 +10,12 @@ import numpy as np
 GREEN, BLUE, RED, GRAY = (60, 170, 60), (220, 120, 30), (40, 40, 220), (150, 150, 150)
 
 
-def trajectory_plot(path, room_size, train_t, test_gt_t, pred_t, keyframe, title="") -> None:
-    """x (east) to the right, z (north) up; metres → pixels.  BGR colours: training green, ground
-    truth of the test frames grey, keyframes' predicted positions blue, filtered frames' red."""
+def trajectory_plot(path, room_size, train_t, test_gt_t, pred_t, keyframe, title="", matches=None,
+                    position_errors=None, roles=None, gamma=None) -> None:  # fmt: skip
+    """Left, paper Fig. 6: top view, x (east) to the right, z (north) up; BGR colours: training green,
+    test ground truth grey, keyframes' predicted positions blue, filtered frames' red.  Right (with
+    ``matches``): good matches against position error per test frame, γ drawn — the relation that
+    makes KS work (frames with no candidate sit at 0 matches)."""
     w, _, d = room_size
     s, m = 90, 50
     W, H = int(w * s) + 2 * m, int(d * s) + 2 * m + 40
@@ -44,7 +47,61 @@ def trajectory_plot(path, room_size, train_t, test_gt_t, pred_t, keyframe, title
         cv2.putText(img, label, (x + 14, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     if title:
         cv2.putText(img, title, (m, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    if matches is not None:
+        img = np.hstack([img, _matches_panel(H, matches, position_errors, roles, keyframe_all(matches, gamma), gamma)])
     _ok, buf = cv2.imencode(".png", img)
     from ksapr.io import atomic_write_bytes
 
     atomic_write_bytes(path, buf.tobytes())
+
+
+def keyframe_all(matches, gamma):
+    return [m is not None and gamma is not None and m >= gamma for m in matches]
+
+
+ROLE_MARKERS = {"revisit": cv2.MARKER_DIAMOND, "leave": cv2.MARKER_TRIANGLE_UP, "changed": cv2.MARKER_SQUARE}
+
+
+def _matches_panel(H, matches, errors, roles, keyframe, gamma) -> np.ndarray:
+    """Good matches (y, log scale) against position error of the APR (x, metres), γ as a line."""
+    W, m = 560, 60
+    img = np.full((H, W, 3), 255, np.uint8)
+    errs = [e for e in errors if e is not None]
+    xmax = max(0.5, float(np.percentile(errs, 95)) * 1.1) if errs else 1.0
+    ymax = max(10.0, max((v or 0) for v in matches) * 1.2)
+
+    def px(e, k):
+        x = m + min(e, xmax) / xmax * (W - 2 * m)
+        y = H - m - np.log10(1 + (k or 0)) / np.log10(1 + ymax) * (H - 2 * m)
+        return int(x), int(y)
+
+    cv2.rectangle(img, (m, m), (W - m, H - m), (0, 0, 0), 1)
+    for e, k, role, kf in zip(errors, matches, roles or ["revisit"] * len(matches), keyframe):
+        if e is None:
+            continue
+        cv2.drawMarker(img, px(e, k), BLUE if kf else RED, ROLE_MARKERS.get(role, cv2.MARKER_CROSS), 8, 1, cv2.LINE_AA)
+    if gamma is not None:
+        y = px(0, gamma)[1]
+        cv2.line(img, (m, y), (W - m, y), (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            img, f"gamma = {gamma}", (W - m - 110, y - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA
+        )
+    for k in (0, 10, 100, 1000):
+        if k <= ymax:
+            y = px(0, k)[1]
+            cv2.putText(img, str(k), (m - 40, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    for i in range(5):
+        e = xmax * i / 4
+        cv2.putText(
+            img, f"{e:.2f}", (px(e, 0)[0] - 14, H - m + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA
+        )
+    cv2.putText(
+        img, "APR position error (m)", (W // 2 - 80, H - 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
+    )
+    cv2.putText(img, "good matches (log)", (8, m - 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    x = m
+    for role, mk in ROLE_MARKERS.items():
+        cv2.drawMarker(img, (x + 5, 22), (0, 0, 0), mk, 8, 1, cv2.LINE_AA)
+        cv2.putText(img, role, (x + 14, 26), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 110
+    return img

@@ -32,9 +32,9 @@ class DemoConfig:
 
 
 DEMO_CONFIGS = {
-    "default": DemoConfig(train_frames=150, test_frames=60, train_seconds=115, max_epochs=40),
+    "default": DemoConfig(train_frames=150, test_frames=60, train_seconds=900, max_epochs=40),
     "quick": DemoConfig(
-        train_frames=60, test_frames=24, train_seconds=30, max_epochs=20, calibration_pairs=80, bench_frames=3
+        train_frames=60, test_frames=24, train_seconds=600, max_epochs=20, calibration_pairs=80, bench_frames=3
     ),
 }
 
@@ -75,6 +75,13 @@ def trajectories(cfg: DemoConfig, seed: int):
         6: _loop(ne, (1.8, 2.5), (0.6, 1.1), 1.4, across, phase=0.35, jitter=0.05, rng=rng),
     }
     return seqs, [1, 2, 3], [4, 5, 6]
+
+
+#: What each test sequence is for (summary.json per_test_sequence[SEQ]["role"]; README explains them):
+#: revisit — the training area again, poses near training poses: KS should keep most of it;
+#: leave — an area and viewing directions the training never saw: KS should reject it;
+#: changed — a revisit of a training sequence with one object re-textured: kept where the change is small.
+ROLES = {4: "revisit", 5: "leave", 6: "changed"}
 
 
 def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = True, log=print) -> dict:
@@ -206,6 +213,12 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
         pred[ok],
         [r.keyframe for r, k in zip(fast, ok) if k],
         title=f"KS-APR demo: {sum(r.keyframe for r in fast)}/{len(fast)} keyframes",
+        matches=[r.matches for r in fast],
+        position_errors=[
+            float(np.linalg.norm(np.asarray(r.t) - te.poses.t[te.poses.index()[r.name]])) if r.t else None for r in fast
+        ],
+        roles=[ROLES[int(r.name[4:6])] for r in fast],
+        gamma=pack.gamma,
     )
     t1 = time.perf_counter()
     build_bundle(str(out / "apr.onnx"), str(out / f"{SCENE}.ksdb"), str(out / "unity_bundle"), warn=log)
@@ -239,7 +252,14 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     per_seq = {}
     for s in test:
         rs = [r for r in fast if r.name.startswith(f"seq-{s:02d}/")]
-        per_seq[f"seq-{s:02d}"] = {"frames": len(rs), "keyframes": sum(r.keyframe for r in rs)}
+        acc_all = summarize(rs, te.poses)
+        per_seq[f"seq-{s:02d}"] = {
+            "frames": len(rs),
+            "keyframes": sum(r.keyframe for r in rs),
+            "role": ROLES[s],
+            "median_t_all": acc_all.all["median_t"] if acc_all.all else None,
+            "median_t_kept": acc_all.kept["median_t"] if acc_all.kept else None,
+        }
     summary = {
         "all": summ["fast"]["all"],
         "kept": summ["fast"]["kept"],
@@ -274,9 +294,16 @@ def format_summary(s: dict, out: Path) -> str:
         f"test frames {a['n']}",
         accuracy_table([("all frames", a), ("keyframes", k)]),
         f"keyframe ratio {s['keyframe_ratio']:.3f}; paper and fast modes agree on {100 * s['modes_agree']:.0f}% of decisions",
-        "per test sequence (keyframes/frames): "
-        + ", ".join(f"{q} {v['keyframes']}/{v['frames']}" for q, v in s["per_test_sequence"].items())
-        + "  (04 revisits training, 05 leaves it, 06 revisits with a changed object)",
+        "what KS did per role: "
+        + "; ".join(
+            f"{v['role']} {q}: kept {v['keyframes']}/{v['frames']} ({100 * v['keyframes'] / max(1, v['frames']):.0f}%)"
+            + (
+                f", median error {v['median_t_all']:.2f} → {v['median_t_kept']:.2f} m"
+                if v.get("median_t_all") is not None and v.get("median_t_kept") is not None
+                else ""
+            )
+            for q, v in s["per_test_sequence"].items()
+        ),
     ]
     if a["median_t"] and k["median_t"] is not None:
         lines.append(

@@ -28,8 +28,9 @@ def train_apr(
     progress: bool = True,
 ):
     """AdamW on L1(position) + β·L1(unit quaternion), light colour jitter, cosine learning rate over
-    ``max_epochs`` (seeded, so a run is repeatable); ``seconds`` is a safety cap that stops early on a
-    slow machine (the summary reports the epochs done)."""
+    exactly ``max_epochs`` (seeded, so a run is repeatable on any machine).  ``seconds`` is a safety
+    cap: hitting it fails the run loudly (:class:`~ksapr.errors.KsaprError`) instead of training fewer
+    epochs silently, which would change every figure."""
     import torch
 
     from ksapr.export.models.tiny import TinyAPR
@@ -76,5 +77,12 @@ def train_apr(
         bar.update()
         bar.set_postfix(loss=f"{loss_v:.3f}")
     bar.close()
+    if epochs < max_epochs:
+        from ksapr.errors import KsaprError
+
+        raise KsaprError(
+            f"APR training hit its {seconds:.0f} s safety cap after {epochs} of {max_epochs} epochs; a shorter "
+            "training would change every figure, so the demo stops here (this machine is much slower than expected)"
+        )
     net.eval()
     return net, {"epochs": epochs, "seconds": time.perf_counter() - t0, "final_loss": loss_v}
