@@ -25,7 +25,7 @@ class DemoConfig:
     test_frames: int
     train_seconds: float
     max_epochs: int
-    d_th: float = 0.3
+    d_th: float = 0.45
     ratio: float = 0.7
     calibration_pairs: int = 200
     bench_frames: int = 5
@@ -67,12 +67,12 @@ def trajectories(cfg: DemoConfig, seed: int):
 
     seqs = {
         1: _loop(nt, (1.8, 2.5), (0.9, 1.6), 1.5, outward),
-        2: _loop(nt, (1.8, 2.5), (0.6, 1.1), 1.4, across, phase=0.3),
+        2: _loop(nt, (1.5, 2.5), (0.7, 1.3), 1.2, outward, phase=0.3),
         3: _loop(nt, (1.6, 2.4), (0.4, 0.8), 1.6, outward, phase=1.0, turn=-1.0),
         # test: 4 revisits seq 1's area; 5 leaves it (east half, new directions); 6 revisits seq 2 with a changed object
         4: _loop(ne, (1.8, 2.5), (0.9, 1.6), 1.5, outward, phase=0.05, jitter=0.05, rng=rng),
         5: _loop(ne, (4.6, 2.5), (0.8, 1.5), 1.5, lambda s, p: p + np.array([np.cos(s + 2), -0.2, np.sin(s + 2)])),
-        6: _loop(ne, (1.8, 2.5), (0.6, 1.1), 1.4, across, phase=0.35, jitter=0.05, rng=rng),
+        6: _loop(ne, (1.5, 2.5), (0.7, 1.3), 1.2, outward, phase=0.35, jitter=0.05, rng=rng),
     }
     return seqs, [1, 2, 3], [4, 5, 6]
 

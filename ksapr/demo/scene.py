@@ -89,7 +89,7 @@ class Room:
     changed: list[Quad] = field(default_factory=list)  # the quads of the object that changes in the test
 
 
-def make_room(seed: int = 0, size=(6.0, 3.0, 5.0), px_per_m: int = 170) -> Room:
+def make_room(seed: int = 0, size=(6.0, 3.0, 5.0), px_per_m: int = 400) -> Room:
     rng = np.random.default_rng(seed)
     w, h, d = size
     quads = []
@@ -106,6 +106,7 @@ def make_room(seed: int = 0, size=(6.0, 3.0, 5.0), px_per_m: int = 170) -> Room:
         tw, th = int(np.linalg.norm(u) * px_per_m), int(np.linalg.norm(v) * px_per_m)
         quads.append(Quad(np.array(o, float), u, v, make_texture(rng, tw, th, int(rng.integers(0, 180)))))
     boxes = [
+        ((3.0, 0, 2.5), (0.12, 2.4, 3.6)),  # a partition: the west half sees no far wall across the room
         ((1.2, 0, 1.2), (0.8, 0.9, 0.6)),
         ((4.6, 0, 3.8), (1.0, 0.7, 0.8)),
         ((3.0, 0, 2.6), (0.6, 1.2, 0.6)),
@@ -115,7 +116,7 @@ def make_room(seed: int = 0, size=(6.0, 3.0, 5.0), px_per_m: int = 170) -> Room:
     for i, (c, s) in enumerate(boxes):
         b = _box(rng, c, s, int(rng.integers(0, 180)), px_per_m)
         room.quads += b
-        if i == 2:
+        if i == 3:
             room.changed = b
     return room
 
