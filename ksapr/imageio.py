@@ -15,7 +15,6 @@ A hostile or broken file must cost a bounded amount of memory and time and fail 
 from __future__ import annotations
 
 import os
-import stat
 import struct
 
 import numpy as np
@@ -173,9 +172,15 @@ def check_image_bytes(data: bytes, source: str, max_px: int | None = None) -> tu
 
 
 def decode_bytes(data: bytes, flags: int, source: str, max_px: int | None = None) -> np.ndarray:
+    """Check the header (:func:`check_image_bytes`), then decode."""
+    check_image_bytes(data, source, max_px)
+    return decode_checked(data, flags, source)
+
+
+def decode_checked(data: bytes, flags: int, source: str) -> np.ndarray:
+    """Decode bytes whose header :func:`check_image_bytes` already accepted."""
     import cv2
 
-    check_image_bytes(data, source, max_px)
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     except cv2.error as e:
@@ -191,10 +196,3 @@ def read_image(path: str | os.PathLike, flags: int | None = None, max_px: int | 
 
     data = read_file_bounded(path, MAX_FILE_BYTES, "image")
     return decode_bytes(data, cv2.IMREAD_COLOR if flags is None else flags, str(path), max_px)
-
-
-def is_regular_file(path: str | os.PathLike) -> bool:
-    try:
-        return stat.S_ISREG(os.stat(path).st_mode)
-    except OSError:
-        return False

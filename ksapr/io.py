@@ -290,7 +290,8 @@ def _is_bundle_zip(p: Path) -> bool:
         return False
 
 
-def _files_under(d: Path) -> set[str]:
+def files_under(d: Path) -> set[str]:
+    """Every non-folder entry below ``d``, as posix paths relative to it."""
     return {q.relative_to(d).as_posix() for q in d.rglob("*") if not q.is_dir()}
 
 
@@ -303,12 +304,12 @@ def _is_bundle_dir(d: Path) -> bool:
         listed = set(man["files"]) | {found[0].relative_to(d).as_posix()}
     except (ValueError, KeyError, TypeError, OSError):
         return False
-    return "ksapr_version" in man and _files_under(d) <= listed
+    return "ksapr_version" in man and files_under(d) <= listed
 
 
 def _is_bench_dir(d: Path) -> bool:
     return all(
-        n in ("bench.json", "bench.md") or (n.startswith("sweep_") and n.endswith(".png")) for n in _files_under(d)
+        n in ("bench.json", "bench.md") or (n.startswith("sweep_") and n.endswith(".png")) for n in files_under(d)
     )
 
 

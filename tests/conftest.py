@@ -39,3 +39,16 @@ def need_tools(*names: str) -> None:
 @pytest.fixture
 def mono():
     need_tools("mcs", "mono")
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_split_cache(tmp_path_factory):
+    """Fast selectors cache their measured thread split; in tests that cache lives in a temporary
+    folder, never in the user's ~/.cache (tests that check the cache set their own)."""
+    old = os.environ.get("KSAPR_CACHE_DIR")
+    os.environ["KSAPR_CACHE_DIR"] = str(tmp_path_factory.mktemp("ksapr-cache"))
+    yield
+    if old is None:
+        os.environ.pop("KSAPR_CACHE_DIR", None)
+    else:
+        os.environ["KSAPR_CACHE_DIR"] = old

@@ -11,11 +11,11 @@ GREEN, BLUE, RED, GRAY = (60, 170, 60), (220, 120, 30), (40, 40, 220), (150, 150
 
 
 def trajectory_plot(path, room_size, train_t, test_gt_t, pred_t, keyframe, title="", matches=None,
-                    position_errors=None, roles=None, gamma=None) -> None:  # fmt: skip
+                    position_errors=None, roles=None, gamma=None, decisions=None) -> None:  # fmt: skip
     """Left, paper Fig. 6: top view, x (east) to the right, z (north) up; BGR colours: training green,
     test ground truth grey, keyframes' predicted positions blue, filtered frames' red.  Right (with
     ``matches``): good matches against position error per test frame, γ drawn — the relation that
-    makes KS work (frames with no candidate sit at 0 matches)."""
+    makes KS work (frames with no candidate sit at 0 matches); ``decisions``: each frame's keyframe flag."""
     w, _, d = room_size
     s, m = 90, 50
     W, H = int(w * s) + 2 * m, int(d * s) + 2 * m + 40
@@ -48,15 +48,12 @@ def trajectory_plot(path, room_size, train_t, test_gt_t, pred_t, keyframe, title
     if title:
         cv2.putText(img, title, (m, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
     if matches is not None:
-        img = np.hstack([img, _matches_panel(H, matches, position_errors, roles, keyframe_all(matches, gamma), gamma)])
+        flags = decisions if decisions is not None else [False] * len(matches)
+        img = np.hstack([img, _matches_panel(H, matches, position_errors, roles, flags, gamma)])
     _ok, buf = cv2.imencode(".png", img)
     from ksapr.io import atomic_write_bytes
 
     atomic_write_bytes(path, buf.tobytes())
-
-
-def keyframe_all(matches, gamma):
-    return [m is not None and gamma is not None and m >= gamma for m in matches]
 
 
 ROLE_MARKERS = {"revisit": cv2.MARKER_DIAMOND, "leave": cv2.MARKER_TRIANGLE_UP, "changed": cv2.MARKER_SQUARE}

@@ -219,6 +219,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
         ],
         roles=[ROLES[int(r.name[4:6])] for r in fast],
         gamma=pack.gamma,
+        decisions=[r.keyframe for r in fast],
     )
     t1 = time.perf_counter()
     build_bundle(str(out / "apr.onnx"), str(out / f"{SCENE}.ksdb"), str(out / "unity_bundle"), warn=log)

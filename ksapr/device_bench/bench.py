@@ -30,6 +30,7 @@ from ksapr.runtime.matching import BFMatcher, GemmMatcher, fused_kernel_status
 from ksapr.runtime.retrieval import PoseRetriever
 from ksapr.runtime.selector import STAGES, FrameResult, KeyframeSelector, SelectorOptions
 from ksapr.runtime.summary import stats, timing_stats
+from ksapr.runtime.threads import cpu_model
 from ksapr.timing import interleaved_ms
 
 #: The paper's figures (ms).  PC: SIFT 8–10, match 1–2, retrieval 1–2 (1 220 images).  iPhone 14 Pro
@@ -106,9 +107,6 @@ class BenchReport:
         return {k: v for k, v in asdict(self).items() if v is not None or k == "decisions_agree"}
 
 
-from ksapr.runtime.threads import cpu_model  # noqa: E402  (one definition, re-exported here)
-
-
 def gemm_peak_gflops(threads: int, n: int = 1024, repeat: int = 7) -> float:
     """float32 GEMM throughput of numpy's BLAS on this CPU (best of ``repeat``)."""
     a = np.random.default_rng(0).random((n, n), dtype=np.float32)
@@ -124,10 +122,10 @@ def _time(fn) -> float:
     return time.perf_counter() - t0
 
 
-def _frames(o: BenchOptions, db):
+def _frames(o: BenchOptions, db, pred: PoseSet | None):
     """[(name, path or None, loader)] where loader() → BGR image (or None)."""
-    if o.pred is not None:
-        names = (o.pred if isinstance(o.pred, PoseSet) else read_poses(o.pred)).names
+    if pred is not None:
+        names = pred.names
     else:
         names = list(db.names)
     if o.image_root:
@@ -181,10 +179,10 @@ def _mixed_predictions(pred: PoseSet | None, names: list[str], db, every: int) -
 def _run_bench(o: BenchOptions, db) -> BenchReport:
     from ksapr.runtime.selector import CameraFrame
 
-    frames = _frames(o, db)
+    pred = read_poses(o.pred) if isinstance(o.pred, (str, os.PathLike)) else o.pred
+    frames = _frames(o, db, pred)
     if not frames:
         raise KsaprError("no frames")
-    pred = read_poses(o.pred) if isinstance(o.pred, (str, os.PathLike)) else o.pred
     n_total = o.warmup + o.frames
     frames = [frames[i % len(frames)] for i in range(n_total)]
     camera = o.frame_source == "camera" or any(f[1] is None for f in frames)

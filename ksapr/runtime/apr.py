@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from ksapr.errors import KsaprError, ModelExportError
-from ksapr.imageio import MAX_FILE_BYTES, check_image_bytes, decode_bytes, read_file_bounded
+from ksapr.imageio import MAX_FILE_BYTES, check_image_bytes, decode_checked, read_file_bounded
 from ksapr.posefile import PoseSet, read_poses
 
 META_PREFIX = "ksapr."
@@ -121,7 +121,7 @@ def decode_for(path: str | os.PathLike, rule: PreprocessRule) -> np.ndarray:
             if short // k >= need_s and long_ // k >= need_l:
                 flag = f
                 break
-    return decode_bytes(data, flag, str(path))
+    return decode_checked(data, flag, str(path))
 
 
 @dataclass

@@ -141,8 +141,6 @@ class CameraFrame:
     @classmethod
     def from_file(cls, path, name: str | None = None, luma: bool = False) -> CameraFrame:
         """Decode a file outside the timed pipeline (the bench's ``frame_source``)."""
-        from ksapr.imageio import read_image
-
         bgr = read_image(path)
         return cls(
             name if name is not None else Path(path).name, bgr, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if luma else None

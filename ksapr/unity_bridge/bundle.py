@@ -22,7 +22,7 @@ import numpy as np
 
 from ksapr import __version__
 from ksapr.errors import BundleError, KsaprError
-from ksapr.io import atomic_dir, atomic_path, check_output, read_json_bounded
+from ksapr.io import atomic_dir, atomic_path, check_output, files_under, read_json_bounded
 from ksapr.io import sha256_file as sha256
 from ksapr.runtime.conventions import check_conventions
 
@@ -229,7 +229,7 @@ def build_bundle(
     return BundleReport(out, scene, files, lint.ok, lint.problems, zip_path)
 
 
-def _read_manifest(root: Path) -> tuple[Path, dict]:
+def read_manifest(root: Path) -> tuple[Path, dict]:
     """(path, manifest) — structurally valid, or :class:`BundleError` naming what is wrong."""
     if not root.is_dir():
         raise BundleError(f"{root}: not a folder; --verify takes a bundle folder")
@@ -268,8 +268,7 @@ def _file_problems(root: Path, mpath: Path, files: dict) -> list[str]:
     required = [f"Assets/KSAPR/Scripts/{s}" for s in SCRIPTS]
     required += [f"{scene_rel}/model.onnx", f"{scene_rel}/database.ksdb", "README.md"]
     bad += [f"{r}: not in the manifest" for r in required if r not in files]
-    on_disk = {q.relative_to(root).as_posix() for q in root.rglob("*") if not q.is_dir()}
-    extra = sorted(on_disk - set(files) - {mpath.relative_to(root).as_posix()})
+    extra = sorted(files_under(root) - set(files) - {mpath.relative_to(root).as_posix()})
     bad += [f"{e}: in the bundle but not in the manifest" for e in extra]
     return bad
 
@@ -279,7 +278,7 @@ def check_bundle(path: str, device_reader: bool = True) -> BundleVerification:
     manifest is a :class:`BundleError`).  ``problems`` are the Python checks' findings;
     ``device_reader`` the verdict of the bundle's own C# reader under mono, run independently."""
     root = Path(path)
-    mpath, man = _read_manifest(root)
+    mpath, man = read_manifest(root)
     files = man["files"]
     scene_dir = mpath.parent
     rep = BundleVerification(str(root), man["scene"], len(files), bool(man["unity"].get("compatible")))

@@ -122,17 +122,16 @@ def _medians(rows, key: str, stages, rename=None) -> dict:
 
 
 def simulate(bundle: str, pred: str, image_root: str, mode: str = "fast", dump_n: int = 5) -> SimulationReport:
-    import cv2
-
+    from ksapr.imageio import read_image
     from ksapr.posefile import read_poses
     from ksapr.runtime.apr import PreprocessRule
     from ksapr.runtime.selector import KeyframeSelector, SelectorOptions
-    from ksapr.unity_bridge.bundle import _read_manifest
+    from ksapr.unity_bridge.bundle import read_manifest
 
     if mode not in ("paper", "fast"):
         raise BundleError(f"--mode must be paper or fast, got {mode!r}")
     root = Path(bundle)
-    mpath, man = _read_manifest(root)
+    mpath, man = read_manifest(root)
     db = mpath.parent / "database.ksdb"
     poses = read_poses(pred)
     libdir, exe = build(root)
@@ -160,7 +159,7 @@ def simulate(bundle: str, pred: str, image_root: str, mode: str = "fast", dump_n
         diffs = []
         for k in range(min(dump_n, len(cs))):
             x = np.fromfile(Path(dump) / f"{k}.f32", dtype=np.float32)
-            img = cv2.imread(str(Path(image_root) / cs[k]["name"]), cv2.IMREAD_COLOR)  # the same decoded pixels
+            img = read_image(Path(image_root) / cs[k]["name"])  # the same decoded pixels
             diffs.append(float(np.abs(x - rule.apply(img).ravel()).max()))
     with KeyframeSelector(SelectorOptions(db, predictions=poses, mode=mode)) as sel:
         py = [sel.process_file(Path(image_root) / n, n) for n in poses.names]
