@@ -6,7 +6,8 @@ Setup (as in the Runtime issue): the fox photos (../shared/data/fox) — databas
 index is not a multiple of 5, queries = the others with their ground-truth poses (so retrieval and
 matching run on every frame); APR = PoseNet-ResNet34 exported with random weights (timed on every
 frame; the pose file drives retrieval).  For ``fast`` every (onnxruntime, OpenCV) thread split of a
-2-thread budget is measured; ``paper`` uses 2 / 2.
+2-thread budget is measured overlapped, plus the core hand-off (ORT 2 / OpenCV 1) and the sequential
+split (2 / 2); ``paper`` uses 2 / 2.
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ def main(argv=None):
             progress=lambda s: None,
         )
         runs = {}
-        for split in ((1, 1), (1, 2), (2, 1), (2, 2)):
+        for split in ((1, 1, "overlap"), (1, 2, "overlap"), (2, 1, "overlap"), (2, 2, "overlap"),
+                      (2, 1, "handoff"), (2, 2, "sequential")):  # fmt: skip
             r = run_bench(
                 BenchOptions(
                     str(tmp / "fox.ksdb"),
@@ -67,7 +69,7 @@ def main(argv=None):
                     progress=False,
                 )
             )
-            runs[f"ort{split[0]}_cv{split[1]}"] = {
+            runs[f"ort{split[0]}_cv{split[1]}_{split[2]}"] = {
                 "added_latency_ratio": r.added_latency_ratio,
                 "added_ms": r.added_latency,
                 "end_to_end_ms": {m: v["median"] for m, v in r.end_to_end.items()},
@@ -85,12 +87,12 @@ def main(argv=None):
         print(json.dumps(runs, indent=1))
         return 0
     print(
-        f"{'fast split':<12}{'APR alone':>10}{'paper e2e':>11}{'fast e2e':>10}{'added paper':>13}{'added fast':>12}"
+        f"{'fast split':<22}{'APR alone':>10}{'paper e2e':>11}{'fast e2e':>10}{'added paper':>13}{'added fast':>12}"
         f"{'ratio':>7}{'GEMM/BF':>9}{'(cold)':>8}{'agree':>7}"
     )
     for k, r in runs.items():
         print(
-            f"{k:<12}{r['apr_alone_ms']:>10.1f}{r['end_to_end_ms']['paper']:>11.1f}{r['end_to_end_ms']['fast']:>10.1f}"
+            f"{k:<22}{r['apr_alone_ms']:>10.1f}{r['end_to_end_ms']['paper']:>11.1f}{r['end_to_end_ms']['fast']:>10.1f}"
             f"{r['added_ms']['paper']:>13.1f}{r['added_ms']['fast']:>12.1f}{r['added_latency_ratio']:>7.3f}"
             f"{r['gemm_over_bf']:>9.3f}{r['gemm_cold_over_bf']:>8.3f}{100 * r['decisions_agree']:>6.0f}%"
         )

@@ -100,8 +100,10 @@ def make_nerf(root: Path, n=6, missing=2, seed=2) -> Path:
     return root
 
 
-def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="", nan=False) -> Path:
-    """A tiny APR in the canonical interface (no torch): outputs ``pose`` (+ 0 × mean pixel)."""
+def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="", nan=False, busy: int = 0) -> Path:
+    """A tiny APR in the canonical interface (no torch): outputs ``pose`` (+ 0 × mean pixel).
+    ``busy``: that many 3×3 convolutions with 64 channels before the mean, so the model has real
+    work that onnxruntime spreads over its thread pool (the output stays the constant pose)."""
     import onnx
     from onnx import TensorProto as TP
     from onnx import helper
@@ -109,8 +111,15 @@ def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="
     p = np.asarray(pose, dtype=np.float32).reshape(1, 7)
     if nan:
         p[0, 3:] = np.nan
-    nodes = [
-        helper.make_node("ReduceMean", ["image"], ["m"], axes=[1, 2, 3], keepdims=0),
+    rng = np.random.default_rng(0)
+    inits, nodes, x = [], [], "image"
+    for k in range(busy):
+        w = rng.standard_normal((64, 3 if k == 0 else 64, 3, 3)).astype(np.float32) * 0.05
+        inits.append(helper.make_tensor(f"w{k}", TP.FLOAT, w.shape, w.ravel().tolist()))
+        nodes.append(helper.make_node("Conv", [x, f"w{k}"], [f"c{k}"], pads=[1, 1, 1, 1]))
+        x = f"c{k}"
+    nodes += [
+        helper.make_node("ReduceMean", [x], ["m"], axes=[1, 2, 3], keepdims=0),
         helper.make_node("Unsqueeze", ["m", "ax"], ["m2"]),
         helper.make_node("Mul", ["m2", "zero"], ["z"]),
         helper.make_node("Add", ["z", "base"], ["pose"]),
@@ -124,6 +133,7 @@ def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="
             helper.make_tensor("base", TP.FLOAT, [1, 7], p.ravel().tolist()),
             helper.make_tensor("zero", TP.FLOAT, [], [0.0]),
             helper.make_tensor("ax", TP.INT64, [1], [1]),
+            *inits,
         ],
     )
     m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)])

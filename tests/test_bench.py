@@ -92,7 +92,8 @@ def test_committed_runtime_benchmark_runs(shared_data, monkeypatch, capsys):
     monkeypatch.setattr(bench_runtime, "SHARED", shared_data)
     assert bench_runtime.main(["--frames", "2", "--json"]) == 0
     runs = json.loads(capsys.readouterr().out)
-    assert set(runs) == {"ort1_cv1", "ort1_cv2", "ort2_cv1", "ort2_cv2"}
+    assert set(runs) == {"ort1_cv1_overlap", "ort1_cv2_overlap", "ort2_cv1_overlap", "ort2_cv2_overlap",
+                         "ort2_cv1_handoff", "ort2_cv2_sequential"}  # fmt: skip
     for r in runs.values():
         assert math.isfinite(r["added_latency_ratio"]) and math.isfinite(r["gemm_over_bf"])  # structure, not timing
         assert r["decisions_agree"] == 1.0 and r["counts_equal"] == 1.0

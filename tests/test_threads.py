@@ -1,8 +1,9 @@
-"""Fast-mode scheduling: the measured thread split (cached), speculation that never blocks the next
-frame, and the camera-like frame source."""
+"""Fast-mode scheduling: the measured thread split (cached), the core hand-off, speculation that never
+blocks the next frame (warm pool threads), and the camera-like frame source."""
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -13,10 +14,22 @@ import pytest
 from synth import make_7scenes, make_pose_onnx
 
 from ksapr.datasets import load_dataset
+from ksapr.errors import KsaprError
 from ksapr.export.dbpack import PackOptions, pack_dataset
 from ksapr.posefile import write_poses
 from ksapr.runtime import CameraFrame, KeyframeSelector, SelectorOptions
-from ksapr.runtime.threads import Speculation, candidates
+from ksapr.runtime.threads import (
+    CoreHandoff,
+    Speculation,
+    SpeculationPool,
+    candidates,
+    handoff_supported,
+    handoff_task,
+    model_digest,
+    pool_threads,
+)
+
+needs_handoff = pytest.mark.skipif(not handoff_supported(), reason="needs Linux /proc, sched_setaffinity, 2+ CPUs")
 
 
 @pytest.fixture(scope="module")
@@ -35,20 +48,151 @@ def _nice(tid: int) -> int:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is read from /proc")
-def test_abandoned_speculation_runs_at_the_lowest_priority():
+def test_abandoned_speculation_runs_at_the_lowest_priority_then_retires():
+    pool = SpeculationPool()
     go = threading.Event()
-    s = Speculation(lambda: go.wait(10) and 7)
+    s = pool.submit(lambda: go.wait(10) and 7)
     assert _nice(s._tid) == _nice(threading.get_native_id())
     s.abandon()
     assert _nice(s._tid) == 19  # it finishes alone, on CPU the next frame leaves idle
     go.set()
     assert s.result() == 7
+    s.thread.join(10)
+    assert not s.thread.is_alive()  # nice 19 cannot be undone unprivileged: never reused
+    assert pool.submit(lambda: 1).thread is not s.thread
+
+
+def test_pool_reuses_idle_threads_and_never_waits_for_a_busy_one():
+    pool = SpeculationPool(max_idle=2)
+    a = pool.submit(threading.get_native_id)
+    tid = a.result()
+    time.sleep(0.05)  # the worker is back in the pool
+    b = pool.submit(threading.get_native_id)
+    assert b.result() == tid and pool.threads_started == 1  # warm: its SIFT buffers stay mapped
+    go = threading.Event()
+    busy = pool.submit(go.wait, 10)
+    other = pool.submit(threading.get_native_id)
+    assert other.result() != busy._tid and pool.threads_started == 2  # a new thread, not a queue
+    go.set()
+    busy.result()
+    pool.close()
 
 
 def test_split_candidates_never_oversubscribe():
     for n in (1, 2, 4, 8):
-        for a, b, overlap in candidates(n):
-            assert (a + b <= max(n, 2)) if overlap else (a, b) == (n, n)
+        for handoff in (False, True):
+            cands = candidates(n, handoff)
+            assert cands[-1] == (n, n, "sequential")
+            for a, b, sched in cands:
+                if sched == "overlap":
+                    assert a + b <= max(n, 2)
+                elif sched == "handoff":  # SIFT's thread takes one of the APR's cores, lent back after
+                    assert handoff and n > 1 and (a, b) == (n, 1)
+            assert any(c[2] == "handoff" for c in cands) == (handoff and n > 1)
+
+
+def _mask(tid: int) -> set[int]:
+    return os.sched_getaffinity(tid)
+
+
+@needs_handoff
+def test_core_handoff_moves_the_pool_onto_the_sift_core_when_sift_is_done():
+    stop = threading.Event()
+    ids = []
+    helper = threading.Thread(target=lambda: (ids.append(threading.get_native_id()), stop.wait(30)))
+    helper.start()
+    while not ids:
+        time.sleep(0.001)
+    me = threading.get_native_id()
+    before = _mask(me)
+    h = CoreHandoff(ids, threads=2)
+    a, b = h.apr_cpus, h.sift_cpu
+    assert len(a) == len(b) == 1 and not a & b
+    try:
+        state = h.begin()
+        assert _mask(ids[0]) == a and _mask(me) == a  # the whole APR pool on the APR's core
+        seen = {}
+
+        def sift():
+            seen["sift"] = _mask(0)
+            return 5
+
+        s = Speculation.start(handoff_task(sift, h, state))
+        assert s.result() == 5 and seen["sift"] == b
+        deadline = time.time() + 5
+        while _mask(ids[0]) != b and time.time() < deadline:
+            time.sleep(0.001)
+        assert _mask(ids[0]) == b  # lent the freed core
+        h.end(state)
+        assert _mask(ids[0]) == h.allowed and _mask(me) == before
+        # A SIFT of an earlier frame that finishes late does not move the pool of the current one.
+        old = h.begin()
+        h.end(old)  # frame 1 done without waiting for its SIFT (no candidate)
+        new = h.begin()
+        h.sift_done(old[0])  # frame 1's SIFT returns during frame 2
+        assert _mask(ids[0]) == a
+        h.end(new)
+        assert h.error is None and _mask(me) == before
+    finally:
+        stop.set()
+        helper.join()
+
+
+@needs_handoff
+def test_core_handoff_turns_itself_off_when_a_pool_thread_is_gone():
+    t = threading.Thread(target=lambda: None)
+    t.start()
+    tid = t.native_id
+    t.join()
+    h = CoreHandoff([tid], threads=2)
+    state = h.begin()
+    h.end(state)
+    assert not h.enabled and "sched_setaffinity" in h.error
+    assert h.begin() is None  # frames go on as a plain overlap
+
+
+@needs_handoff
+def test_pool_threads_are_the_ones_that_work():
+    go, quit_ = threading.Event(), threading.Event()
+    done = threading.Event()
+
+    def worker():
+        while not quit_.is_set():
+            if go.wait(0.01):
+                go.clear()
+                t0 = time.thread_time()
+                while time.thread_time() - t0 < 0.02:  # CPU time, visible in /proc ticks
+                    pass
+                done.set()
+
+    def build():
+        ts = [threading.Thread(target=worker), threading.Thread(target=quit_.wait)]  # one works, one idles
+        for t in ts:
+            t.start()
+        return ts
+
+    def run(_):
+        done.clear()
+        go.set()
+        done.wait(5)
+
+    ts, ids = pool_threads(build, run)
+    quit_.set()
+    for t in ts:
+        t.join()
+    assert ids == [ts[0].native_id]
+
+
+def test_model_digest_reads_an_unchanged_model_once(tmp_path):
+    m = tmp_path / "m.onnx"
+    m.write_bytes(b"abc")
+    memo = {}
+    d = model_digest(m, memo)
+    (key,) = memo
+    memo[key] = "remembered"
+    assert model_digest(m, memo) == "remembered"  # path + size + mtime known: not read again
+    m.write_bytes(b"abcd")
+    assert model_digest(m, memo) not in ("remembered", d)
 
 
 def test_fast_split_is_measured_then_cached_and_explicit_wins(scene, tmp_path, monkeypatch):
@@ -56,11 +200,12 @@ def test_fast_split_is_measured_then_cached_and_explicit_wins(scene, tmp_path, m
     monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
     with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast")) as s:
         first = s.split
-    assert first.source == "measured" and len(first.candidates_ms) == len(candidates(2))
+    # every candidate measured (the hand-off only where the pool's threads could be found)
+    assert first.source == "measured" and set(first.candidates_ms) >= {"ort1_cv1_overlap", "ort2_cv2_sequential"}
     assert (tmp_path / "cache" / "thread_splits.json").is_file()
     with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast")) as s:
         again = s.split
-    assert again.source == "cache" and (again.ort, again.cv, again.overlap) == (first.ort, first.cv, first.overlap)
+    assert again.source == "cache" and (again.ort, again.cv, again.schedule) == (first.ort, first.cv, first.schedule)
     with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", ort_threads=2, cv_threads=1)) as s:
         assert s.split.source == "explicit" and (s.ort_threads, s.cv_threads) == (2, 1)
 
@@ -98,8 +243,49 @@ def test_no_candidate_speculation_does_not_hold_up_the_next_frame(scene, tmp_pat
         first = s._last_speculation
         r2 = s.process_file(root / test.names[1], test.names[1])
         assert r1.reason == r2.reason == "no_candidate"
-        assert s._last_speculation is not first and first._thread is not s._last_speculation._thread
+        assert s._last_speculation is not first and first.thread is not s._last_speculation.thread
     deadline = time.time() + 30
-    while time.time() < deadline and first._thread.is_alive():
+    while time.time() < deadline and first.thread.is_alive():
         time.sleep(0.01)
-    assert not first._thread.is_alive() and np.isfinite(r2.timings["total"])
+    assert not first.thread.is_alive() and np.isfinite(r2.timings["total"])
+
+
+def test_schedule_option_is_checked(scene):
+    _, d, model, _ = scene
+    with pytest.raises(KsaprError, match="unknown schedule"):
+        SelectorOptions(d / "s.ksdb", model=model, schedule="fastest")
+    with pytest.raises(KsaprError, match="paper mode"):
+        SelectorOptions(d / "s.ksdb", model=model, mode="paper", schedule="handoff")
+
+
+@needs_handoff
+def test_handoff_decides_as_paper_does(scene, tmp_path, monkeypatch):
+    """A model with real work for its pool: the hand-off is in force (pool threads found) and its
+    decisions, match counts and retrieved images are those of paper mode, frame by frame."""
+    root, d, _, test = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    busy = make_pose_onnx(tmp_path / "busy.onnx", [0, 0, 0, 1, 0, 0, 0], size=(96, 96), busy=3)
+    out = {}
+    for mode, sched in (("paper", None), ("fast", "handoff")):
+        opts = SelectorOptions(d / "s.ksdb", model=busy, predictions=d / "gt.txt", mode=mode, schedule=sched)
+        with KeyframeSelector(opts) as s:
+            if mode == "fast":
+                assert s.split.schedule == "handoff" and s._handoff.workers, s.split.note
+                assert (s.ort_threads, s.cv_threads) == (2, 1) and not s.apr.spinning
+            else:
+                assert s.apr.spinning  # sequential: the APR has the cores to itself
+            out[mode] = [s.process_frame(CameraFrame.from_file(root / n, n)) for n in test.names]
+            if mode == "fast":
+                assert s._handoff.error is None
+    key = [[(r.keyframe, r.reason, r.matches, r.db_index) for r in out[m]] for m in ("paper", "fast")]
+    assert key[0] == key[1] and any(r.matches for r in out["fast"])
+
+
+def test_handoff_without_pool_threads_falls_back_to_the_default_overlap(scene, tmp_path, monkeypatch):
+    """The tiny model's pool never works (its operators are too small to split): no thread ids, so the
+    hand-off cannot run; the selector says so and uses the default overlap, not two APR threads beside SIFT."""
+    _, d, model, _ = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", schedule="handoff")) as s:
+        assert s.split.schedule == "overlap" and "hand-off unavailable" in s.split.note
+        assert (s.ort_threads, s.cv_threads) == (1, 1) and s._handoff is None

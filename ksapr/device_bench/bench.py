@@ -53,7 +53,7 @@ class BenchOptions:
     modes: tuple[str, ...] = ("paper", "fast")
     sweep: bool = False
     progress: bool = True
-    thread_splits: dict | None = None  # mode → (ort, cv) override
+    thread_splits: dict | None = None  # mode → (ort, cv) or (ort, cv, schedule) override
     # "camera": frames decoded outside the timed pipeline (reported as frame_source), as a phone's
     # camera hands over pixels; "file": each mode decodes the file itself (inside its timings).
     frame_source: str = "camera"
@@ -152,6 +152,12 @@ def _process_decoded(sel: KeyframeSelector, load, name: str) -> FrameResult:
     return r
 
 
+def _split_override(o: BenchOptions, mode: str) -> dict:
+    """SelectorOptions keywords for ``o.thread_splits[mode]``: (ort, cv) or (ort, cv, schedule)."""
+    v = tuple((o.thread_splits or {}).get(mode, ()))
+    return dict(zip(("ort_threads", "cv_threads", "schedule"), v))
+
+
 def run_bench(o: BenchOptions) -> BenchReport:
     if o.model is None and o.pred is None:
         raise KsaprError("give --model and/or --pred")
@@ -188,18 +194,16 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
     camera = o.frame_source == "camera" or any(f[1] is None for f in frames)
     sels = {}
     for m in o.modes:
-        ort_t, cv_t = (o.thread_splits or {}).get(m, (None, None))
         sels[m] = KeyframeSelector(
-            SelectorOptions(db, model=o.model, predictions=pred, mode=m, threads=o.threads, ort_threads=ort_t,
-                            cv_threads=cv_t)
-        )  # fmt: skip
+            SelectorOptions(db, model=o.model, predictions=pred, mode=m, threads=o.threads, **_split_override(o, m))
+        )
     # APR alone on all threads: the paper selector's session has exactly that configuration.
     if o.model is None:
         apr = None
     elif "paper" in sels and sels["paper"].ort_threads == o.threads:
         apr = sels["paper"].apr
     else:
-        apr = OnnxApr(o.model, o.threads)
+        apr = OnnxApr(o.model, o.threads, spinning=True)  # alone: the cores are its own
     results = {m: [] for m in o.modes}
     apr_alone, source_ms = [], []
     order = (["apr"] if apr else []) + list(o.modes)
@@ -311,10 +315,10 @@ def _carryover_run(o: BenchOptions, db, pred: PoseSet, frames, camera: bool) -> 
     from ksapr.runtime.selector import CameraFrame
 
     mixed, _ = _mixed_predictions(pred, [f[0] for f in frames], db, o.mix_no_candidate)
-    ort_t, cv_t = (o.thread_splits or {}).get("fast", (None, None))
     rs = []
-    with KeyframeSelector(SelectorOptions(db, model=o.model, predictions=mixed, mode="fast", threads=o.threads,
-                                          ort_threads=ort_t, cv_threads=cv_t)) as sel:  # fmt: skip
+    opts = SelectorOptions(db, model=o.model, predictions=mixed, mode="fast", threads=o.threads,
+                           **_split_override(o, "fast"))  # fmt: skip
+    with KeyframeSelector(opts) as sel:
         for name, path, load in frames:
             try:
                 if camera:

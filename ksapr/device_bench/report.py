@@ -61,8 +61,10 @@ def summary_lines(r) -> list[str]:
     if r.get("split"):
         sp = r["split"]
         cand = ", ".join(f"{k} {v:.1f}" for k, v in sp.get("candidates_ms", {}).items())
-        out.append(f"fast thread split: ORT {sp['ort']} / OpenCV {sp['cv']}, {'overlapped' if sp['overlap'] else 'sequential'} "
-                   f"({sp['source']}{'; measured ms: ' + cand if cand else ''})")  # fmt: skip
+        sched = sp.get("schedule") or ("overlap" if sp["overlap"] else "sequential")
+        note = f"; {sp['note']}" if sp.get("note") else ""
+        out.append(f"fast thread split: ORT {sp['ort']} / OpenCV {sp['cv']}, {sched} "
+                   f"({sp['source']}{'; measured ms: ' + cand if cand else ''}{note})")  # fmt: skip
     if r.get("floor"):
         f = r["floor"]
         out.append(f"CPU-work floor of the added latency: ({f['apr_work_ms']:.1f} APR + {f['query_branch_work_ms']:.1f} query "

@@ -167,7 +167,11 @@ def read_model_info(session, path) -> ModelInfo:
 class OnnxApr:
     """An exported APR run by onnxruntime (CPU)."""
 
-    def __init__(self, path: str | os.PathLike, threads: int | None = None):
+    def __init__(self, path: str | os.PathLike, threads: int | None = None, spinning: bool = False):
+        """``spinning``: idle pool threads busy-wait *during* a run (and stop when it returns), which
+        saves each operator's wake-up (measured: PoseNet on 2 threads 26.3 vs 27.6 ms).  Only for a
+        session whose runs have the cores to themselves (paper mode, the sequential split): beside the
+        query SIFT, a spinning thread takes exactly the CPU SIFT needs."""
         import onnxruntime as ort
 
         self.path = Path(path)
@@ -178,9 +182,10 @@ class OnnxApr:
         so.inter_op_num_threads = 1
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
-        # No busy-waiting of idle ORT threads: the pipeline shares the cores with OpenCV (SIFT,
-        # matching), and spinning threads steal exactly the CPU those stages need.
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+        if spinning:
+            so.add_session_config_entry("session.force_spinning_stop", "1")
+        self.spinning = spinning
         try:
             self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types

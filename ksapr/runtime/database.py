@@ -418,6 +418,13 @@ class Database:
             raise _fail(f"image {i} does not decode to a {w}x{h} {self.encoding} grayscale image", self.path)
         return img
 
+    def feature_counts(self) -> np.ndarray:
+        """Stored keypoints per image (int64, length ``n``; the blob index is checked first)."""
+        if not self.has_features:
+            raise DatabaseFormatError(f"{self.path}: has no precomputed features; re-pack with --features sift")
+        self._blob_index()
+        return np.diff(np.asarray(self._vec("feature_offsets"), dtype=np.int64))
+
     def features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """(keypoints K×2 float32/float16 view, descriptors K×D uint8 view) of image ``i``."""
         if not self.has_features:

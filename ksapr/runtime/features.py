@@ -116,7 +116,7 @@ class FeatureExtractor:
         kps, desc = self._sift.detectAndCompute(gray, None)
         if desc is None or len(kps) == 0:
             return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
-        xy = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
+        xy = np.asarray(cv2.KeyPoint_convert(kps), dtype=np.float32).reshape(-1, 2)  # C++, not a Python loop
         return xy, to_uint8_descriptors(desc)
 
 

@@ -33,7 +33,15 @@ from ksapr.runtime.database import Database, open_database
 from ksapr.runtime.features import FeatureExtractor, preprocess
 from ksapr.runtime.matching import BFMatcher, GemmMatcher
 from ksapr.runtime.retrieval import PoseRetriever, RetrievalOptions
-from ksapr.runtime.threads import Speculation, SplitChoice, choose_split
+from ksapr.runtime.threads import (
+    SCHEDULES,
+    CoreHandoff,
+    Speculation,
+    SplitChoice,
+    build_pool,
+    choose_split,
+    handoff_task,
+)
 
 STAGES = (
     "decode",
@@ -110,8 +118,11 @@ class SelectorOptions:
     cv_threads: int | None = None
     quat_distance: str = "euclidean"
     allow_convention_mismatch: bool = False
+    # fast mode: how the query SIFT shares the cores with the APR ("overlap", "handoff", "sequential";
+    # ksapr.runtime.threads).  None: measured at start-up (with a model), unless threads are given.
+    schedule: str | None = None
     # fast mode with a model: measure (or load from the cache) the fastest thread split at start-up
-    # (ksapr.runtime.threads); ignored when ort_threads / cv_threads are given.
+    # (ksapr.runtime.threads); ignored when ort_threads / cv_threads / schedule are given.
     auto_split: bool = True
 
     def __post_init__(self):
@@ -126,6 +137,10 @@ class SelectorOptions:
             v = getattr(self, k)
             if v is not None and not 1 <= v <= 256:
                 raise KsaprError(f"{k} must be in 1..256, got {v}")
+        if self.schedule is not None and self.schedule not in SCHEDULES:
+            raise KsaprError(f"unknown schedule {self.schedule!r}; choose one of {', '.join(SCHEDULES)}")
+        if self.mode == Mode.PAPER and self.schedule not in (None, "sequential"):
+            raise KsaprError(f"paper mode runs its stages one after the other; schedule {self.schedule!r} is for fast")
         DEFAULT_PARAMS.override(self.d_th, self.gamma, self.ratio)  # overrides are range-checked here
 
 
@@ -183,13 +198,15 @@ class KeyframeSelector:
         self.db = open_database(o.database) if self._owns_db else o.database
         self.params = self.db.params.override(o.d_th, o.gamma, o.ratio)
         self.d_th, self.gamma, self.ratio = self.params.d_th, self.params.gamma, self.params.ratio
-        ort_t, cv_t = THREAD_SPLITS[o.mode](o.threads)
+        schedule = o.schedule or ("overlap" if o.mode == Mode.FAST else "sequential")
+        ort_t, cv_t = {"handoff": (o.threads, 1), "sequential": (o.threads, o.threads)}.get(
+            schedule, THREAD_SPLITS[o.mode](o.threads)
+        )
         self.ort_threads = o.ort_threads or ort_t
         self.cv_threads = o.cv_threads or cv_t
-        explicit = o.ort_threads is not None or o.cv_threads is not None
-        self.split = SplitChoice(
-            self.ort_threads, self.cv_threads, o.mode == Mode.FAST, "explicit" if explicit else "default"
-        )
+        explicit = o.ort_threads is not None or o.cv_threads is not None or o.schedule is not None
+        self.split = SplitChoice(self.ort_threads, self.cv_threads, schedule, "explicit" if explicit else "default")
+        workers: list[int] = []
         self.retriever = PoseRetriever(
             self.db.positions, self.db.rotations, RetrievalOptions(self.d_th, o.quat_distance)
         )
@@ -199,12 +216,15 @@ class KeyframeSelector:
         self.replay = PoseFileApr(o.predictions) if o.predictions is not None else None
         if o.model is not None:
             if o.mode == Mode.FAST and o.auto_split and not explicit:
-                self.split, self.apr = choose_split(
-                    o.model, o.threads, lambda n: OnnxApr(o.model, n), self.feature_options
-                )
+                self.split, self.apr, workers = choose_split(
+                    o.model, o.threads, lambda n, spin: OnnxApr(o.model, n, spin), self.feature_options,
+                    sample=self._sample(),
+                )  # fmt: skip
                 self.ort_threads, self.cv_threads = self.split.ort, self.split.cv
-            else:
-                self.apr = OnnxApr(o.model, self.ort_threads)
+            elif schedule == "handoff":
+                workers, self.apr, _ = build_pool(lambda n, spin: OnnxApr(o.model, n, spin), self.ort_threads)
+            else:  # the APR has the cores to itself only when nothing runs beside it
+                self.apr = OnnxApr(o.model, self.ort_threads, spinning=schedule == "sequential")
             if self.replay is None:
                 check_conventions(
                     self.apr.info.conventions(), self.db.metadata, allow_mismatch=o.allow_convention_mismatch
@@ -214,11 +234,37 @@ class KeyframeSelector:
         self.use_db_features = o.mode == Mode.FAST and self.db.has_features
         # The match runs after the APR and the query SIFT are done: it may use the whole budget.
         self.matcher = BFMatcher() if o.mode == Mode.PAPER else GemmMatcher(o.threads)
-        # Speculative query SIFT (fast, overlapped split, an ONNX APR to overlap with): a thread per frame.
+        # Speculative query SIFT (fast, overlapped split, an ONNX APR to overlap with): warm pool threads.
         self._speculate = o.mode == Mode.FAST and self.split.overlap and isinstance(self.apr, OnnxApr)
         self._last_speculation: Speculation | None = None
+        # The hand-off needs the APR pool's thread ids; without them the schedule is a plain overlap.
+        self._handoff = (
+            CoreHandoff(workers, o.threads) if self._speculate and self.split.schedule == "handoff" else None
+        )
+        if self.split.schedule == "handoff" and (self._handoff is None or not self._handoff.enabled):
+            # Two APR threads beside SIFT, unpinned, are the worst split: fall back to the default overlap.
+            self._handoff = None
+            if isinstance(self.apr, OnnxApr) and o.ort_threads is None:
+                self.ort_threads, self.cv_threads = THREAD_SPLITS["fast"](o.threads)
+                self.apr = OnnxApr(o.model, self.ort_threads)
+            self.split = SplitChoice(self.ort_threads, self.cv_threads, "overlap", self.split.source,
+                                     self.split.candidates_ms, "hand-off unavailable here (no pool thread ids)")  # fmt: skip
         cv2.setNumThreads(self.cv_threads)
         self.matcher.count(np.zeros((2, 128), np.uint8), np.ones((2, 128), np.uint8), 0.7)  # warm-up
+
+    def _sample(self) -> np.ndarray | None:
+        """A stored database image with the median stored keypoint count (the middle one without stored
+        features): what the split is measured on.  None (synthetic) when there is none or it fails."""
+        n = self.db.n
+        if n == 0:
+            return None
+        try:
+            j = n // 2
+            if self.db.has_features:
+                j = int(np.argsort(self.db.feature_counts(), kind="stable")[n // 2])
+            return self.db.image(j)
+        except (DatabaseFormatError, ValueError):
+            return None
 
     # -- per frame --------------------------------------------------------------------------------
     def _query_features(self, src, tm: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -256,10 +302,7 @@ class KeyframeSelector:
         name = name if name is not None else Path(path).name
         t0 = _now()
         onnx = isinstance(self.apr, OnnxApr)
-        pending = None
-        if self._speculate:
-            ftm: dict[str, float] = {}
-            pending = (self._spawn(self._query_features, str(path), ftm), ftm)
+        pending = self._speculation(str(path)) if self._speculate else None
         try:
             img = self.apr.decode(path) if onnx else read_image(path)
             err = None
@@ -268,7 +311,7 @@ class KeyframeSelector:
         dt = 1e3 * (_now() - t0)
         if img is None:
             if pending is not None:
-                pending[0].abandon()
+                self._release(pending)
             return FrameResult(name, False, Reason.BAD_IMAGE, timings={"decode": dt, "total": dt}, error=err)
         return self._guarded(img, name, t0, {"decode": dt}, pending, str(path) if onnx else None)
 
@@ -284,11 +327,23 @@ class KeyframeSelector:
         color = frame.bgr if frame.bgr is not None else frame.luma
         return self._guarded(color, frame.name, _now(), {}, None, frame.luma)
 
-    def _spawn(self, fn, *args) -> Speculation:
+    def _speculation(self, src) -> tuple[Speculation, dict, object]:
+        """Start this frame's query SIFT in a pool thread: (the speculation, its timings, hand-off state)."""
         if self._last_speculation is not None and not self._last_speculation.future.done():
             self._last_speculation.abandon()  # never reached here normally: a frame's result is awaited or abandoned
-        self._last_speculation = s = Speculation(fn, *args)
-        return s
+        state = self._handoff.begin() if self._handoff is not None else None
+        ftm: dict[str, float] = {}  # filled by the SIFT thread
+        self._last_speculation = s = Speculation.start(
+            handoff_task(self._query_features, self._handoff, state), src, ftm
+        )
+        return s, ftm, state
+
+    def _release(self, pending, abandon: bool = True) -> None:
+        """The APR is done with the cores (hand-off); ``abandon``: the speculation's result is not needed."""
+        if self._handoff is not None:
+            self._handoff.end(pending[2])
+        if abandon:
+            pending[0].abandon()
 
     def _guarded(self, image, name: str, t0: float, tm: dict, pending, features_from) -> FrameResult:
         if cv2.getNumThreads() != self.cv_threads:
@@ -313,19 +368,18 @@ class KeyframeSelector:
         ):
             desc = getattr(image, "shape", type(image).__name__)
             return FrameResult(name, False, Reason.BAD_IMAGE, error=f"expected a uint8 image, got {desc}")
-        if pending is not None:
-            fut, ftm = pending
-        elif self._speculate:
-            ftm = {}  # filled by the SIFT thread
-            fut = self._spawn(self._query_features, image if features_from is None else features_from, ftm)
-        else:  # paper mode, a sequential split, or a pose file: SIFT only once there is a candidate
-            fut = None
+        if pending is None and self._speculate:
+            pending = self._speculation(image if features_from is None else features_from)
+        # else: paper mode, a sequential split, or a pose file: SIFT only once there is a candidate
+        fut, ftm = pending[:2] if pending is not None else (None, None)
         try:
             out = np.asarray(self._predict(image, name, tm), dtype=np.float64).reshape(-1)
         except BaseException:
-            if fut is not None:
-                fut.abandon()
+            if pending is not None:
+                self._release(pending)
             raise
+        if pending is not None:
+            self._release(pending, abandon=False)
         if out.shape != (7,) or not np.all(np.isfinite(out)) or np.linalg.norm(out[3:]) < 1e-12:
             if fut is not None:
                 fut.abandon()
@@ -367,7 +421,7 @@ class KeyframeSelector:
 
     def close(self):
         if self._last_speculation is not None:
-            self._last_speculation.join()
+            self._last_speculation.wait()
         if self._owns_db:
             self.db.close()
 

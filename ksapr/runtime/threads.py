@@ -1,18 +1,30 @@
 """Thread split of the fast path, chosen per machine and model; speculation that never blocks.
 
 **Split.**  In ``fast`` mode the APR (onnxruntime, ``ort`` intra-op threads) and the query SIFT (OpenCV,
-``cv`` threads) can overlap, or run one after the other with every thread each.  Which is faster
-depends on the CPU and the model (how well each scales to more threads), so :func:`choose_split`
-*measures* every candidate on a synthetic frame at start-up — the APR at the model's input size, SIFT
-on a textured 380² image, concurrently for overlap candidates — and keeps the fastest.  The choice is
-cached (``~/.cache/ksapr/thread_splits.json``, or ``$KSAPR_CACHE_DIR``) by model hash, CPU, core count,
-thread budget and library versions.  Explicit ``ort_threads`` / ``cv_threads`` override it.
+``cv`` threads) can overlap, overlap with the core hand-off (below), or run one after the other with
+every thread each.  Which is faster depends on the CPU, the model and the scene (whether SIFT or the
+APR takes longer), so :func:`choose_split` *measures* every candidate at start-up — the APR at the
+model's input size, SIFT on a stored database image (the selector passes one with the median keypoint
+count; a synthetic 380² image otherwise), interleaved, as the selector runs them — and keeps the
+fastest.  The choice is cached (``~/.cache/ksapr/thread_splits.json``, or ``$KSAPR_CACHE_DIR``) by
+model digest, CPU, core count, thread budget, library versions and the sample.  Explicit
+``ort_threads`` / ``cv_threads`` / ``schedule`` override it.
 
 **Speculation.**  An overlapped query SIFT starts before the pose is known; when the pose has no
-candidate (or is invalid) its result is useless, but OpenCV's SIFT cannot be cancelled.  Each
-speculation therefore runs in a thread of its own (:class:`Speculation`); an abandoned one is demoted
-to the lowest CPU priority (nice 19, Linux) and left to finish alone, so it only uses CPU that the next
-frame leaves idle, and the next frame's speculation gets a fresh thread instead of queueing behind it.
+candidate (or is invalid) its result is useless, but OpenCV's SIFT cannot be cancelled.  Speculations
+run in a pool of warm threads (:class:`SpeculationPool`): an idle thread is reused (a fresh one
+page-faults SIFT's buffers in again, ~10 ms per frame), a busy one is never waited for — the next
+frame gets another thread instead of queueing behind it; an abandoned one is demoted to the lowest CPU
+priority (nice 19, Linux), finishes alone on CPU the next frame leaves idle, and retires.
+
+**Core hand-off** (schedule ``handoff``, Linux).  Overlapping a one-thread APR with a one-thread SIFT
+leaves a core idle from the moment SIFT finishes until the APR does; giving the APR two threads
+beside SIFT is worse (onnxruntime splits each operator statically, and the half that shares SIFT's
+core holds up the other).  The hand-off runs the APR's whole thread pool (``ort`` threads) on the
+cores SIFT does not use — its threads take turns there, about one-thread speed — and the moment the
+query SIFT returns, moves a pool thread onto the freed core, so the rest of the inference runs on
+every core.  It needs the pool's thread ids (:func:`pool_threads`, from ``/proc``) and
+``os.sched_setaffinity``; where either is missing it is not a candidate.
 """
 
 from __future__ import annotations
@@ -22,6 +34,7 @@ import hashlib
 import json
 import os
 import platform
+import queue
 import threading
 import time
 from concurrent.futures import Future
@@ -30,54 +43,252 @@ from pathlib import Path
 
 import numpy as np
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+#: How the query SIFT and the APR share the cores in ``fast`` mode (see the module docstring).
+SCHEDULES = ("overlap", "handoff", "sequential")
 
 
 @dataclass
 class SplitChoice:
     ort: int
     cv: int
-    overlap: bool  # query SIFT concurrently with the APR (else after retrieval, only with a candidate)
+    # "overlap": query SIFT concurrently with the APR; "handoff": the same, and SIFT's core joins the
+    # APR when SIFT is done; "sequential": SIFT after retrieval, only with a candidate.
+    schedule: str
     source: str  # "measured", "cache", "explicit", "default"
     candidates_ms: dict = field(default_factory=dict)  # "ort1_cv1_overlap" → measured ms per frame
+    note: str = ""  # why the schedule in force differs from the one asked for, if it does
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {self.schedule!r}; known: {', '.join(SCHEDULES)}")
+
+    @property
+    def overlap(self) -> bool:
+        """The query SIFT starts with the APR (speculatively)."""
+        return self.schedule != "sequential"
+
+    def key(self) -> str:
+        return f"ort{self.ort}_cv{self.cv}_{self.schedule}"
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {**asdict(self), "overlap": self.overlap}
+
+
+def _task_ids() -> set[int]:
+    return {int(t) for t in os.listdir("/proc/self/task")}
+
+
+def _cpu_ticks(tid: int) -> int:
+    """utime + stime of one thread of this process (clock ticks), -1 when it is gone."""
+    try:
+        f = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(f[11]) + int(f[12])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
+def handoff_supported() -> bool:
+    return hasattr(os, "sched_setaffinity") and Path("/proc/self/task").is_dir() and len(os.sched_getaffinity(0)) >= 2
+
+
+def pool_threads(build, run, runs: int = 3) -> tuple[object, list[int]]:
+    """``(build(), ids)``: the native ids of the threads that ``build()`` created and that then worked
+    while ``run(obj)`` ran (onnxruntime's intra-op pool; idle helpers are left out).  Threads the
+    process starts elsewhere meanwhile could be mistaken for pool threads only if they also work
+    during these runs; a wrong id only makes the hand-off slower, never a result different."""
+    if not handoff_supported():
+        return build(), []
+    before = _task_ids()
+    obj = build()
+    run(obj)
+    new = sorted(_task_ids() - before)
+    ticks = {t: _cpu_ticks(t) for t in new}
+    t0 = time.perf_counter()
+    while True:  # enough work for the pool threads' CPU time to show in clock ticks
+        for _ in range(runs):
+            run(obj)
+        if time.perf_counter() - t0 > 0.05:
+            break
+    return obj, [t for t in new if ticks[t] >= 0 and _cpu_ticks(t) > ticks[t]]
+
+
+class CoreHandoff:
+    """Per frame: :meth:`begin` confines the APR's pool (``workers`` and the calling thread) to the
+    budget's cores but one (``threads`` of the allowed cores, lowest first), which the SIFT thread
+    takes (:meth:`sift_start`); :meth:`sift_done` moves one pool thread onto it; :meth:`end` (after
+    the inference) restores every mask.  A token per frame keeps a late SIFT thread of an earlier
+    frame from moving the pool of a later one.  The first OS error (a pool thread gone, a mask
+    refused) turns the hand-off off for good and is kept in :attr:`error`; the frame goes on as a
+    plain overlap."""
+
+    def __init__(self, workers: list[int], threads: int = 2):
+        self.workers = list(workers)
+        self.allowed = set(os.sched_getaffinity(0))
+        self.cpus = sorted(self.allowed)[: max(2, threads)]
+        self.sift_cpu = {self.cpus[-1]}
+        self.apr_cpus = set(self.cpus[:-1])
+        self.error: str | None = None
+        self._lock = threading.Lock()
+        self._token = 0
+        self._active = False
+
+    @property
+    def enabled(self) -> bool:
+        return self.error is None and bool(self.workers)
+
+    def _set(self, tid: int, cpus: set[int]) -> None:
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except OSError as e:
+            self.error = self.error or f"sched_setaffinity({tid}): {e}"
+
+    def begin(self) -> tuple[int, set[int]] | None:
+        """In the thread that runs the APR, before it; returns what :meth:`end` needs."""
+        if not self.enabled:
+            return None
+        with self._lock:
+            self._token += 1
+            self._active = True
+            saved = os.sched_getaffinity(0)
+            for t in self.workers:
+                self._set(t, self.apr_cpus)
+            self._set(0, self.apr_cpus)
+            return self._token, saved
+
+    def sift_start(self) -> None:
+        if self.enabled:
+            self._set(0, self.sift_cpu)
+
+    def sift_done(self, token: int | None) -> None:
+        """In the SIFT thread, when its work is done: lend its core to the APR's pool."""
+        with self._lock:
+            if token is not None and self._active and token == self._token and self.enabled:
+                self._set(self.workers[-1], self.sift_cpu)  # forces the move; end() widens it again
+        if self.enabled:
+            self._set(0, self.allowed)
+
+    def end(self, state: tuple[int, set[int]] | None) -> None:
+        if state is None:
+            return
+        with self._lock:
+            self._active = False
+            for t in self.workers:
+                self._set(t, self.allowed)
+            self._set(0, state[1])
+
+
+class _Worker(threading.Thread):
+    """A pool thread: runs speculations one after the other while the pool keeps it."""
+
+    def __init__(self, pool: SpeculationPool):
+        super().__init__(name="ksapr-sift", daemon=True)
+        self.pool = pool
+        self.tid: int | None = None
+        self.demoted = False  # nice 19 cannot be undone without privileges: a demoted worker retires
+        self.jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._ready = threading.Event()
+
+    def run(self):
+        self.tid = threading.get_native_id()
+        self._ready.set()
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            fn, args, fut = job
+            if fut.set_running_or_notify_cancel():
+                try:
+                    fut.set_result(fn(*args))
+                except BaseException as e:  # delivered to whoever asks for the result
+                    fut.set_exception(e)
+            if not self.pool._back(self):
+                return
+
+
+class SpeculationPool:
+    """Threads for speculative work (the query SIFT).  An idle thread is reused — a fresh thread
+    page-faults SIFT's ~30 MB of working buffers in again on every frame (measured: ~8000 minor faults
+    and +10 ms per 380² SIFT); a busy one (an abandoned speculation still running) is never waited for:
+    a new thread is started instead.  At most ``max_idle`` idle threads are kept."""
+
+    def __init__(self, max_idle: int = 2):
+        self.max_idle = max_idle
+        self.threads_started = 0
+        self._idle: list[_Worker] = []
+        self._lock = threading.Lock()
+
+    def submit(self, fn, *args) -> Speculation:
+        with self._lock:
+            w = self._idle.pop() if self._idle else None
+        if w is None:
+            w = _Worker(self)
+            w.start()
+            w._ready.wait()
+            with self._lock:
+                self.threads_started += 1
+        s = Speculation(w, Future())
+        w.jobs.put((fn, args, s.future))
+        return s
+
+    def _back(self, w: _Worker) -> bool:
+        """A worker finished a job: keep it (False: it retires)."""
+        with self._lock:
+            if w.demoted or len(self._idle) >= self.max_idle:
+                return False
+            self._idle.append(w)
+            return True
+
+    def _demote(self, s: Speculation) -> None:
+        with self._lock:
+            if s.future.done():
+                return
+            s._worker.demoted = True
+        with contextlib.suppress(AttributeError, OSError, PermissionError):
+            os.setpriority(os.PRIO_PROCESS, s._worker.tid, 19)
+
+    def close(self) -> None:
+        """Let the idle threads exit (busy ones exit when done)."""
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for w in idle:
+            w.jobs.put(None)
+
+
+#: The process-wide pool the selector's speculations run in.
+POOL = SpeculationPool()
 
 
 class Speculation:
-    """Runs ``fn(*args)`` in a new daemon thread; :meth:`abandon` demotes a still-running one."""
+    """``fn(*args)`` running in a pool thread (:meth:`SpeculationPool.submit`, or :meth:`start` on the
+    shared :data:`POOL`); :meth:`abandon` demotes a still-running one."""
 
-    def __init__(self, fn, *args):
-        self.future: Future = Future()
-        self._tid: int | None = None
-        self._started = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(fn, args), name="ksapr-sift", daemon=True)
-        self._thread.start()
-        self._started.wait()
+    def __init__(self, worker: _Worker, future: Future):
+        self._worker = worker
+        self.future = future
 
-    def _run(self, fn, args):
-        self._tid = threading.get_native_id()
-        self._started.set()
-        if not self.future.set_running_or_notify_cancel():
-            return
-        try:
-            self.future.set_result(fn(*args))
-        except BaseException as e:  # delivered to whoever asks for the result
-            self.future.set_exception(e)
+    @classmethod
+    def start(cls, fn, *args) -> Speculation:
+        return POOL.submit(fn, *args)
+
+    @property
+    def thread(self) -> threading.Thread:
+        return self._worker
+
+    @property
+    def _tid(self) -> int | None:
+        return self._worker.tid
 
     def result(self):
         return self.future.result()
 
     def abandon(self) -> None:
-        """The result will not be used: let the thread finish at the lowest priority."""
-        if self.future.done() or self._tid is None:
-            return
-        with contextlib.suppress(AttributeError, OSError, PermissionError):
-            os.setpriority(os.PRIO_PROCESS, self._tid, 19)
+        """The result will not be used: its thread finishes at the lowest priority, then retires."""
+        self._worker.pool._demote(self)
 
-    def join(self, timeout: float | None = None) -> None:
-        self._thread.join(timeout)
+    def wait(self, timeout: float | None = None) -> None:
+        with contextlib.suppress(Exception):
+            self.future.exception(timeout)
 
 
 def _cache_file() -> Path:
@@ -96,24 +307,40 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def cache_key(model_path, threads: int) -> str:
+def model_digest(model_path, memo: dict | None = None) -> str:
+    """sha256 (16 hex digits) of the model file; ``memo`` maps path + size + mtime to known digests,
+    so an unchanged model is not read again."""
+    st = os.stat(model_path)
+    mkey = f"{os.path.realpath(model_path)}|{st.st_size}|{st.st_mtime_ns}"
+    if memo is not None and mkey in memo:
+        return memo[mkey]
+    h = hashlib.sha256()
+    with open(model_path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    if memo is not None:
+        memo[mkey] = h.hexdigest()[:16]
+    return h.hexdigest()[:16]
+
+
+def cache_key(model_path, threads: int, memo: dict | None = None) -> str:
     import cv2
     import onnxruntime
 
     from ksapr import __version__
 
-    h = hashlib.sha256()
-    with open(model_path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return "|".join([h.hexdigest()[:16], cpu_model(), str(os.cpu_count()), str(threads), __version__,
+    return "|".join([model_digest(model_path, memo), cpu_model(), str(os.cpu_count()), str(threads), __version__,
                      onnxruntime.__version__, cv2.__version__])  # fmt: skip
 
 
-def candidates(threads: int) -> list[tuple[int, int, bool]]:
-    """Overlap splits that do not oversubscribe the budget, and the sequential split (all threads each)."""
-    out = [(a, threads - a, True) for a in range(1, threads)] if threads > 1 else [(1, 1, True)]
-    out.append((threads, threads, False))
+def candidates(threads: int, handoff: bool | None = None) -> list[tuple[int, int, str]]:
+    """Overlap splits that do not oversubscribe the budget; the hand-off (every thread for the APR, one
+    for SIFT, where :func:`handoff_supported`); the sequential split (all threads each)."""
+    handoff = handoff_supported() if handoff is None else handoff
+    out = [(a, threads - a, "overlap") for a in range(1, threads)] if threads > 1 else [(1, 1, "overlap")]
+    if handoff and threads > 1:
+        out.append((threads, 1, "handoff"))
+    out.append((threads, threads, "sequential"))
     return out
 
 
@@ -128,33 +355,66 @@ def _synthetic_gray(size: int = 380) -> np.ndarray:
     return cv2.GaussianBlur(img, (3, 3), 0)
 
 
-def measure_split(infer, sift, cv_threads: int, overlap: bool, reps: int = 3) -> float:
-    """Median ms of one APR inference and one query SIFT, overlapped (SIFT in its own thread) or not."""
+def run_schedule(infer, sift, cv_threads: int, schedule: str, handoff: CoreHandoff | None = None) -> float:
+    """ms of one APR inference and one query SIFT under ``schedule`` (SIFT in its own thread unless
+    sequential), run as the selector runs them."""
     import cv2
 
-    ts = []
-    for _ in range(reps + 1):
-        cv2.setNumThreads(cv_threads)
-        t0 = time.perf_counter()
-        if overlap:
-            s = Speculation(sift)
-            infer()
-            s.result()
-        else:
-            infer()
-            sift()
-        ts.append(1e3 * (time.perf_counter() - t0))
-    return float(np.median(ts[1:]))
+    cv2.setNumThreads(cv_threads)
+    t0 = time.perf_counter()
+    if schedule == "sequential":
+        infer()
+        sift()
+    else:
+        h = handoff if schedule == "handoff" else None
+        state = h.begin() if h else None
+        s = Speculation.start(handoff_task(sift, h, state))
+        infer()
+        if h:
+            h.end(state)
+        s.result()
+    return 1e3 * (time.perf_counter() - t0)
+
+
+def handoff_task(fn, handoff: CoreHandoff | None, state):
+    """``fn`` wrapped for the SIFT thread: on SIFT's core, and lending it to the APR when done."""
+    if handoff is None or state is None:
+        return fn
+
+    def task(*args):
+        handoff.sift_start()
+        try:
+            return fn(*args)
+        finally:
+            handoff.sift_done(state[0])
+
+    return task
+
+
+def build_pool(make_apr, n: int, spinning: bool = False) -> tuple[list[int], object, np.ndarray]:
+    """(pool thread ids, ``make_apr(n, spinning)``, a synthetic input it was warmed up with)."""
+    holder = {}
+
+    def make():
+        holder["apr"] = apr = make_apr(n, spinning)
+        h, w = apr.info.preprocess.size
+        holder["x"] = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
+        return apr
+
+    apr, workers = pool_threads(make, lambda a: a.infer(holder["x"]))
+    return workers, apr, holder["x"]
 
 
 def choose_split(
-    model_path, threads: int, make_apr, feature_options, use_cache: bool = True
-) -> tuple[SplitChoice, object]:
-    """(the fastest measured split, the APR session built for it).  ``make_apr(ort_threads)`` builds an
-    :class:`~ksapr.runtime.apr.OnnxApr`."""
+    model_path, threads: int, make_apr, feature_options, use_cache: bool = True, sample: np.ndarray | None = None
+) -> tuple[SplitChoice, object, list[int]]:
+    """(the fastest measured split, the APR session built for it, that session's pool thread ids for the
+    hand-off).  ``make_apr(ort_threads, spinning)`` builds an :class:`~ksapr.runtime.apr.OnnxApr`
+    (spinning for the sequential split only).  ``sample``:
+    a SIFT input typical of the scene (the selector passes a database image; SIFT's cost follows the
+    content, and which schedule wins depends on whether SIFT or the APR takes longer), else synthetic."""
     from ksapr.runtime.features import FeatureExtractor
 
-    key = cache_key(model_path, threads)
     path = _cache_file()
     cache = {}
     if use_cache:
@@ -162,27 +422,46 @@ def choose_split(
             cache = json.loads(path.read_text())
             if cache.get("version") != CACHE_VERSION:
                 cache = {}
-        hit = cache.get("entries", {}).get(key)
-        if hit:
-            c = SplitChoice(hit["ort"], hit["cv"], hit["overlap"], "cache", hit.get("candidates_ms", {}))
-            return c, make_apr(c.ort)
-    gray = _synthetic_gray(feature_options.crop)
+    gray = _synthetic_gray(feature_options.crop) if sample is None else np.ascontiguousarray(sample)
+    key = cache_key(model_path, threads, cache.setdefault("hashes", {}))
+    key += "|" + hashlib.sha256(gray.tobytes() + str(gray.shape).encode()).hexdigest()[:12]
+    hit = cache.get("entries", {}).get(key) if use_cache else None
+
+    if hit and hit.get("schedule") in SCHEDULES:
+        c = SplitChoice(hit["ort"], hit["cv"], hit["schedule"], "cache", hit.get("candidates_ms", {}))
+        if c.schedule != "handoff" or handoff_supported():
+            workers, apr, _ = build_pool(make_apr, c.ort, c.schedule == "sequential")
+            if c.schedule != "handoff" or workers:
+                return c, apr, workers
     ex = FeatureExtractor(feature_options)
-    sessions = {}
-    results = {}
-    for a, b, ov in candidates(threads):
-        apr = sessions.get(a) or sessions.setdefault(a, make_apr(a))
-        h, w = apr.info.preprocess.size
-        x = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
-        results[(a, b, ov)] = measure_split(lambda apr=apr, x=x: apr.infer(x), lambda: ex(gray), b, ov)
+    built = {}
+    cands = []
+    for a, b, sched in candidates(threads):
+        spin = sched == "sequential"
+        if (a, spin) not in built:
+            built[a, spin] = build_pool(make_apr, a, spin)
+        if sched == "handoff" and not built[a, spin][0]:
+            continue  # the pool's threads could not be told apart: no hand-off here
+        cands.append((a, b, sched))
+    handoffs = {a: CoreHandoff(built[a, False][0], threads) for a, _, sched in cands if sched == "handoff"}
+    times: dict = {c: [] for c in cands}
+    for rep in range(6):  # interleaved, so a slow phase of the machine hits every candidate alike
+        for a, b, sched in cands:
+            _, apr, x = built[a, sched == "sequential"]
+            t = run_schedule(lambda apr=apr, x=x: apr.infer(x), lambda: ex(gray), b, sched, handoffs.get(a))
+            if rep:
+                times[(a, b, sched)].append(t)
+    results = {c: float(np.median(v)) for c, v in times.items()}
     best = min(results, key=results.get)
     c = SplitChoice(best[0], best[1], best[2], "measured",
-                    {f"ort{a}_cv{b}_{'overlap' if ov else 'sequential'}": v for (a, b, ov), v in results.items()})  # fmt: skip
+                    {SplitChoice(a, b, sc, "measured").key(): v for (a, b, sc), v in results.items()})  # fmt: skip
     if use_cache:
         with contextlib.suppress(OSError):
             from ksapr.io import atomic_write_text
 
             entries = cache.get("entries", {})
-            entries[key] = {"ort": c.ort, "cv": c.cv, "overlap": c.overlap, "candidates_ms": c.candidates_ms}
-            atomic_write_text(path, json.dumps({"version": CACHE_VERSION, "entries": entries}, indent=1))
-    return c, sessions[c.ort]
+            entries[key] = {"ort": c.ort, "cv": c.cv, "schedule": c.schedule, "candidates_ms": c.candidates_ms}
+            cache.update(version=CACHE_VERSION, entries=entries)
+            atomic_write_text(path, json.dumps(cache, indent=1))
+    workers, apr, _ = built[c.ort, c.schedule == "sequential"]
+    return c, apr, workers
