@@ -97,6 +97,20 @@ def add_threads(p: argparse.ArgumentParser, default: int = 2) -> None:
     )
 
 
+def add_schedule(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--schedule",
+        default="auto",
+        choices=("auto", "overlap", "handoff", "sequential"),
+        help="fast mode: how the query SIFT shares the cores with the APR (auto: measured at start-up, "
+        "cached; handoff: SIFT's core is lent to the APR when SIFT is done; see ksapr.runtime.threads)",
+    )
+
+
+def schedule_arg(a: argparse.Namespace) -> str | None:
+    return None if a.schedule == "auto" else a.schedule
+
+
 def _clean(o):
     if isinstance(o, float) and not math.isfinite(o):
         return None

@@ -348,8 +348,12 @@ def check_output(path: str | os.PathLike | None, kind: str, inputs=(), flag: str
     kinds); it may not be, contain or lie inside one of ``inputs``; its folder must be writable."""
     if path is None:
         return None
-    path = Path(path)
     is_dir, recognise, desc = OUTPUT_KINDS[kind]
+    if not is_dir and str(path).endswith(("/", os.sep)):  # Path() would drop the slash and write a file "x"
+        raise OutputPathError(
+            f"{flag} {path}: ends with a slash (a folder), but this output is a file; give a file name"
+        )
+    path = Path(path)
     for src in inputs:
         if src is None:
             continue

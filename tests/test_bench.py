@@ -38,6 +38,8 @@ def test_bench_smoke_structure_and_finite_ratios(setup, tmp_path, capsys):
             "3",
             "--warmup",
             "1",
+            "--schedule",
+            "overlap",
             "--out",
             str(out),
             "--json",
@@ -51,8 +53,14 @@ def test_bench_smoke_structure_and_finite_ratios(setup, tmp_path, capsys):
         assert r["end_to_end"][m]["fps"] > 0
     assert math.isfinite(r["added_latency_ratio"]) and r["decisions_agree"] == 1.0
     assert {"gemm_peak_gflops", "apr_gflops", "apr_gflop_count"} <= set(r) and r["skipped_frames"] == 0
-    assert {"ort", "cv", "overlap", "source"} <= set(r["split"]) and r["threads"]["fast"]["ort"] == r["split"]["ort"]
+    assert {"ort", "cv", "schedule", "overlap", "source"} <= set(r["split"])
+    assert (r["split"]["schedule"], r["split"]["source"]) == ("overlap", "explicit")  # --schedule reached fast
+    assert r["threads"]["fast"]["ort"] == r["split"]["ort"]
     assert {"apr_work_ms", "query_branch_work_ms", "match_ms", "cores", "added_ms"} <= set(r["floor"])
+    f = r["floor"]  # the floor is its parts, spread over the cores, minus the APR alone
+    assert math.isclose(f["added_ms"], (f["apr_work_ms"] + f["query_branch_work_ms"] + f["match_ms"]) / f["cores"]
+                        - f["apr_alone_ms"], rel_tol=1e-9)  # fmt: skip
+    assert math.isclose(f["added_latency_ratio"], f["added_ms"] / r["added_latency"]["paper"], rel_tol=1e-9)
     assert "fast_added_over_floor" in r and "no_candidate_carryover_ms" in r and r["frame_source"]["n"] > 0
     assert r["matcher"]["counts_equal"] == 1.0
     assert {"onnxruntime", "opencv", "cpu", "threads"} <= set(r["env"])

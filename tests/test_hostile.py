@@ -192,6 +192,16 @@ def test_output_paths(env, tmp_path, capsys, name):
         call(bench_main, argv, capsys, "output paths", name, expect, protect)
 
 
+def test_file_output_spelled_as_a_folder_is_refused(env, tmp_path, capsys):
+    """``--out res/`` for a file output: Path() would drop the slash and write a file named ``res``."""
+    c = "output paths"
+    out = f"{tmp_path / 'res'}/"
+    call(run_main, _run_args(env, out, ["--json"]), capsys, c, "run_out_trailing_slash", "typed_error")
+    call(export_main, ["db", env["root"], "--out", out, "--quiet"], capsys, c, "db_out_trailing_slash", "typed_error")
+    record(c, "trailing_slash_writes_nothing", not (tmp_path / "res").exists())
+    assert not (tmp_path / "res").exists()
+
+
 def test_outputs_that_are_inputs(env, tmp_path, capsys):
     c = "output paths"
     call(

@@ -297,6 +297,8 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
         rep.floor = cpu_floor(o.model, db, results["fast"], frames, o.threads, float(np.median(apr_alone)))
         if rep.floor["added_ms"] > 0:
             rep.fast_added_over_floor = rep.added_latency["fast"] / rep.floor["added_ms"]
+        if rep.added_latency.get("paper", 0) > 0:  # what added_latency_ratio would be at the floor
+            rep.floor["added_latency_ratio"] = rep.floor["added_ms"] / rep.added_latency["paper"]
     if o.mix_no_candidate and pred is not None and "fast" in o.modes:
         rep.no_candidate_carryover_ms = _carryover_run(o, db, pred, frames, camera)
     if o.model:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ksapr.cli_util import add_json, add_quiet, add_threads, cli_entry, dumps, make_parser
+from ksapr.cli_util import add_json, add_quiet, add_schedule, add_threads, cli_entry, dumps, make_parser, schedule_arg
 from ksapr.io import check_output
 
 
@@ -20,6 +20,7 @@ def parser():
     p.add_argument("--frames", type=int, default=30, help="measured frames per mode (after the warm-up)")
     p.add_argument("--warmup", type=int, default=3, help="frames run first and not measured")
     add_threads(p)
+    add_schedule(p)
     p.add_argument("--mode", default="both", choices=["paper", "fast", "both"], help="which pipeline(s) to profile")
     p.add_argument("--sweep", action="store_true", help="retrieval / matching / SIFT scaling tables (+ PNG plots)")
     p.add_argument(
@@ -50,7 +51,8 @@ def main(argv=None) -> int:
     check_output(a.out, "bench", (a.db, a.model, a.pred))  # before the run: never clobber what is not ours
     o = BenchOptions(a.db, a.model, a.pred, a.image_root, a.frames, a.warmup, a.threads, modes, a.sweep,
                      progress=not (a.json or a.quiet), frame_source=a.frame_source,
-                     mix_no_candidate=a.mix_no_candidate)  # fmt: skip
+                     mix_no_candidate=a.mix_no_candidate,
+                     thread_splits={"fast": (None, None, schedule_arg(a))} if schedule_arg(a) else None)  # fmt: skip
     r = run_bench(o)
     files = write_reports(r, a.out) if a.out else []
     if a.json:

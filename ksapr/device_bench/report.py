@@ -69,7 +69,8 @@ def summary_lines(r) -> list[str]:
         f = r["floor"]
         out.append(f"CPU-work floor of the added latency: ({f['apr_work_ms']:.1f} APR + {f['query_branch_work_ms']:.1f} query "
                    f"branch + {f['match_ms']:.2f} match) / {f['cores']} cores − {f['apr_alone_ms']:.1f} APR alone = "
-                   f"{f['added_ms']:.1f} ms; fast_added_over_floor {r.get('fast_added_over_floor') or float('nan'):.2f}")  # fmt: skip
+                   f"{f['added_ms']:.1f} ms; fast_added_over_floor {r.get('fast_added_over_floor') or float('nan'):.2f}"
+                   + (f"; added_latency_ratio at the floor {f['added_latency_ratio']:.3f}" if "added_latency_ratio" in f else ""))  # fmt: skip
     if r.get("no_candidate_carryover_ms") is not None:
         out.append(f"no_candidate_carryover_ms (fast; after a no-candidate frame vs after a verified one): "
                    f"{r['no_candidate_carryover_ms']:.2f}")  # fmt: skip

@@ -111,7 +111,7 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
         raise ModelExportError(f"--quantize {o.quantize!r}: only int8 is supported")
     out = Path(o.out)
     inputs = [o.weights if o.weights != "random" else None, o.frame_stats]
-    check_output(out, "onnx", inputs)  # before any work: never clobber what is not ours
+    check_output(o.out, "onnx", inputs)  # before any work: never clobber what is not ours (as typed: "m/" is refused)
     for flag, suffix in (("--quantize", ".int8.onnx"), ("--fp16", ".fp16.onnx")):
         if o.quantize if flag == "--quantize" else o.fp16:
             check_output(out.with_name(out.stem + suffix), "onnx", inputs, flag)

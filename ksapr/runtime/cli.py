@@ -8,7 +8,18 @@ import json
 import sys
 from pathlib import Path
 
-from ksapr.cli_util import Terminated, accuracy_table, add_json, add_quiet, add_threads, cli_entry, dumps, make_parser
+from ksapr.cli_util import (
+    Terminated,
+    accuracy_table,
+    add_json,
+    add_quiet,
+    add_schedule,
+    add_threads,
+    cli_entry,
+    dumps,
+    make_parser,
+    schedule_arg,
+)
 from ksapr.datasets import outside_root
 from ksapr.errors import KsaprError
 from ksapr.io import check_output, read_text_bounded
@@ -105,6 +116,7 @@ def _run_parser() -> argparse.ArgumentParser:
         help="paper: as the paper timed it; fast: same decisions, overlapped",
     )
     add_threads(p)
+    add_schedule(p)
     p.add_argument("--dth", type=float, help="override the database's d_th (scene units)")
     p.add_argument("--gamma", type=int, help="override the database's γ (good matches for a keyframe)")
     p.add_argument("--ratio", type=float, help="override the database's Lowe ratio")
@@ -197,6 +209,7 @@ def run_main(argv=None) -> int:
         gamma=a.gamma,
         ratio=a.ratio,
         threads=a.threads,
+        schedule=schedule_arg(a),
         quat_distance=a.quat_distance,
         allow_convention_mismatch=a.allow_convention_mismatch,
     )
