@@ -148,3 +148,11 @@ def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="
         e.key, e.value = "ksapr." + k, v
     onnx.save(m, str(path))
     return path
+
+
+def export_random_posenet(out, *extra) -> int:
+    """``ksapr-export model posenet-resnet34 --weights random --out OUT EXTRA… --json`` (needs torch); its
+    exit code."""
+    from ksapr.export.cli import main
+
+    return main(["model", "posenet-resnet34", "--weights", "random", "--out", str(out), *map(str, extra), "--json"])

@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from synth import make_7scenes, make_pose_onnx
+from synth import export_random_posenet, make_7scenes, make_pose_onnx
 
 from ksapr.datasets import load_dataset
 from ksapr.errors import BundleError
@@ -224,27 +224,8 @@ def test_csharp_reader_rejects_corrupt_file(packed, tmp_path):
 
 def test_fox_posenet_bundle(shared_data, tmp_path):
     pytest.importorskip("torch")
-    from ksapr.export.cli import main as export_main
-
     ds = load_dataset(shared_data / "fox")
     pack_dataset(ds, tmp_path / "fox.ksdb", PackOptions(d_th=1.0, progress=False))
-    assert (
-        export_main(
-            [
-                "model",
-                "posenet-resnet34",
-                "--weights",
-                "random",
-                "--out",
-                str(tmp_path / "pn.onnx"),
-                "--camera-axes",
-                "opengl",
-                "--pose-frame",
-                ds.pose_frame,
-                "--json",
-            ]
-        )
-        == 0
-    )
+    assert export_random_posenet(tmp_path / "pn.onnx", "--camera-axes", "opengl", "--pose-frame", ds.pose_frame) == 0
     build_bundle(str(tmp_path / "pn.onnx"), str(tmp_path / "fox.ksdb"), str(tmp_path / "b"), warn=lambda s: None)
     assert verify_bundle(str(tmp_path / "b")).unity_compatible is True

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import onnx
 import pytest
-from synth import make_7scenes, make_pose_onnx
+from synth import export_random_posenet, make_7scenes, make_pose_onnx
 
 from ksapr.datasets import load_dataset
 from ksapr.export.cli import main as export_main
@@ -137,21 +137,7 @@ def test_fox_photos_csharp_matches_python(shared_data, tmp_path, capsys):
     fox = str(shared_data / "fox")
     assert export_main(["db", "--dataset", fox, "--layout", "posefile", "--poses", str(tmp_path / "train.txt"),
                         "--out", str(tmp_path / "fox.ksdb"), "--dth", "1.0", "--gamma", "30", "--quiet"]) == 0  # fmt: skip
-    assert (
-        export_main(
-            [
-                "model",
-                "posenet-resnet34",
-                "--weights",
-                "random",
-                "--out",
-                str(tmp_path / "pn.onnx"),
-                "--quiet",
-                "--json",
-            ]
-        )
-        == 0
-    )
+    assert export_random_posenet(tmp_path / "pn.onnx", "--quiet") == 0
     assert (
         export_main(
             [

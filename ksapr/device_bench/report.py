@@ -61,9 +61,8 @@ def summary_lines(r) -> list[str]:
     if r.get("split"):
         sp = r["split"]
         cand = ", ".join(f"{k} {v:.1f}" for k, v in sp.get("candidates_ms", {}).items())
-        sched = sp.get("schedule") or ("overlap" if sp["overlap"] else "sequential")
-        note = f"; {sp['note']}" if sp.get("note") else ""
-        out.append(f"fast thread split: ORT {sp['ort']} / OpenCV {sp['cv']}, {sched} "
+        note = f"; {sp['note']}" if sp["note"] else ""
+        out.append(f"fast thread split: ORT {sp['ort']} / OpenCV {sp['cv']}, {sp['schedule']} "
                    f"({sp['source']}{'; measured ms: ' + cand if cand else ''}{note})")  # fmt: skip
     if r.get("floor"):
         f = r["floor"]

@@ -40,6 +40,7 @@ from ksapr.runtime.threads import (
     SplitChoice,
     build_pool,
     choose_split,
+    default_threads,
     handoff_task,
 )
 
@@ -87,14 +88,6 @@ class Reason(_StrEnum):
 REASONS = tuple(r.value for r in Reason)
 MODES = tuple(m.value for m in Mode)
 
-#: (onnxruntime intra-op threads, OpenCV threads) for a budget of N threads, per mode.  Measured with
-#: benchmarks/bench_runtime.py, every split of 2 cores (see README): in ``fast`` the APR and the query
-#: SIFT overlap, so each gets its own share; two APR threads beside SIFT oversubscribe the cores.
-THREAD_SPLITS = {
-    "paper": lambda n: (n, n),
-    "fast": lambda n: (max(1, n - 1), 1) if n > 1 else (1, 1),
-}
-
 
 @dataclass(frozen=True)
 class SelectorOptions:
@@ -114,7 +107,7 @@ class SelectorOptions:
     gamma: int | None = None
     ratio: float | None = None
     threads: int = 2
-    ort_threads: int | None = None  # default from THREAD_SPLITS
+    ort_threads: int | None = None  # default: ksapr.runtime.threads.default_threads of the schedule
     cv_threads: int | None = None
     quat_distance: str = "euclidean"
     allow_convention_mismatch: bool = False
@@ -199,9 +192,7 @@ class KeyframeSelector:
         self.params = self.db.params.override(o.d_th, o.gamma, o.ratio)
         self.d_th, self.gamma, self.ratio = self.params.d_th, self.params.gamma, self.params.ratio
         schedule = o.schedule or ("overlap" if o.mode == Mode.FAST else "sequential")
-        ort_t, cv_t = {"handoff": (o.threads, 1), "sequential": (o.threads, o.threads)}.get(
-            schedule, THREAD_SPLITS[o.mode](o.threads)
-        )
+        ort_t, cv_t = default_threads(schedule, o.threads)
         self.ort_threads = o.ort_threads or ort_t
         self.cv_threads = o.cv_threads or cv_t
         explicit = o.ort_threads is not None or o.cv_threads is not None or o.schedule is not None
@@ -245,7 +236,7 @@ class KeyframeSelector:
             # Two APR threads beside SIFT, unpinned, are the worst split: fall back to the default overlap.
             self._handoff = None
             if isinstance(self.apr, OnnxApr) and o.ort_threads is None:
-                self.ort_threads, self.cv_threads = THREAD_SPLITS["fast"](o.threads)
+                self.ort_threads, self.cv_threads = default_threads("overlap", o.threads)
                 self.apr = OnnxApr(o.model, self.ort_threads)
             self.split = SplitChoice(self.ort_threads, self.cv_threads, "overlap", self.split.source,
                                      self.split.candidates_ms, "hand-off unavailable here (no pool thread ids)")  # fmt: skip

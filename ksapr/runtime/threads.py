@@ -68,9 +68,6 @@ class SplitChoice:
         """The query SIFT starts with the APR (speculatively)."""
         return self.schedule != "sequential"
 
-    def key(self) -> str:
-        return f"ort{self.ort}_cv{self.cv}_{self.schedule}"
-
     def to_dict(self) -> dict:
         return {**asdict(self), "overlap": self.overlap}
 
@@ -333,15 +330,24 @@ def cache_key(model_path, threads: int, memo: dict | None = None) -> str:
                      onnxruntime.__version__, cv2.__version__])  # fmt: skip
 
 
+def default_threads(schedule: str, threads: int) -> tuple[int, int]:
+    """(onnxruntime, OpenCV) threads of ``schedule`` for a budget of ``threads`` when nothing is measured:
+    overlap gives each its share (two APR threads beside SIFT oversubscribe the cores); the hand-off
+    gives the APR every thread and SIFT one; sequential gives each stage every thread."""
+    return {
+        "overlap": (max(1, threads - 1), 1),
+        "handoff": (threads, 1),
+        "sequential": (threads, threads),
+    }[schedule]
+
+
 def candidates(threads: int, handoff: bool | None = None) -> list[tuple[int, int, str]]:
-    """Overlap splits that do not oversubscribe the budget; the hand-off (every thread for the APR, one
-    for SIFT, where :func:`handoff_supported`); the sequential split (all threads each)."""
+    """Overlap splits that do not oversubscribe the budget; the hand-off (where
+    :func:`handoff_supported`); the sequential split."""
     handoff = handoff_supported() if handoff is None else handoff
     out = [(a, threads - a, "overlap") for a in range(1, threads)] if threads > 1 else [(1, 1, "overlap")]
-    if handoff and threads > 1:
-        out.append((threads, 1, "handoff"))
-    out.append((threads, threads, "sequential"))
-    return out
+    scheds = ("handoff", "sequential") if handoff and threads > 1 else ("sequential",)
+    return out + [(*default_threads(sc, threads), sc) for sc in scheds]
 
 
 def _synthetic_gray(size: int = 380) -> np.ndarray:
@@ -391,8 +397,11 @@ def handoff_task(fn, handoff: CoreHandoff | None, state):
     return task
 
 
-def build_pool(make_apr, n: int, spinning: bool = False) -> tuple[list[int], object, np.ndarray]:
-    """(pool thread ids, ``make_apr(n, spinning)``, a synthetic input it was warmed up with)."""
+def build_pool(
+    make_apr, n: int, spinning: bool = False, find_threads: bool = True
+) -> tuple[list[int], object, np.ndarray]:
+    """(pool thread ids, ``make_apr(n, spinning)``, a synthetic input it was warmed up with).  The ids
+    (:func:`pool_threads`: a few extra runs) only with ``find_threads`` — the hand-off needs them."""
     holder = {}
 
     def make():
@@ -401,6 +410,10 @@ def build_pool(make_apr, n: int, spinning: bool = False) -> tuple[list[int], obj
         holder["x"] = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
         return apr
 
+    if not find_threads:
+        apr = make()
+        apr.infer(holder["x"])
+        return [], apr, holder["x"]
     apr, workers = pool_threads(make, lambda a: a.infer(holder["x"]))
     return workers, apr, holder["x"]
 
@@ -430,16 +443,18 @@ def choose_split(
     if hit and hit.get("schedule") in SCHEDULES:
         c = SplitChoice(hit["ort"], hit["cv"], hit["schedule"], "cache", hit.get("candidates_ms", {}))
         if c.schedule != "handoff" or handoff_supported():
-            workers, apr, _ = build_pool(make_apr, c.ort, c.schedule == "sequential")
+            workers, apr, _ = build_pool(make_apr, c.ort, c.schedule == "sequential", c.schedule == "handoff")
             if c.schedule != "handoff" or workers:
                 return c, apr, workers
     ex = FeatureExtractor(feature_options)
     built = {}
     cands = []
-    for a, b, sched in candidates(threads):
+    all_cands = candidates(threads)
+    for a, b, sched in all_cands:
         spin = sched == "sequential"
         if (a, spin) not in built:
-            built[a, spin] = build_pool(make_apr, a, spin)
+            find = not spin and any(c[0] == a and c[2] == "handoff" for c in all_cands)
+            built[a, spin] = build_pool(make_apr, a, spin, find)
         if sched == "handoff" and not built[a, spin][0]:
             continue  # the pool's threads could not be told apart: no hand-off here
         cands.append((a, b, sched))
@@ -454,7 +469,7 @@ def choose_split(
     results = {c: float(np.median(v)) for c, v in times.items()}
     best = min(results, key=results.get)
     c = SplitChoice(best[0], best[1], best[2], "measured",
-                    {SplitChoice(a, b, sc, "measured").key(): v for (a, b, sc), v in results.items()})  # fmt: skip
+                    {f"ort{a}_cv{b}_{sc}": v for (a, b, sc), v in results.items()})  # fmt: skip
     if use_cache:
         with contextlib.suppress(OSError):
             from ksapr.io import atomic_write_text
