@@ -41,6 +41,7 @@ from ksapr.runtime.threads import (
     build_pool,
     choose_split,
     default_threads,
+    handoff_supported,
     handoff_task,
 )
 
@@ -238,8 +239,9 @@ class KeyframeSelector:
             if isinstance(self.apr, OnnxApr) and o.ort_threads is None:
                 self.ort_threads, self.cv_threads = default_threads("overlap", o.threads)
                 self.apr = OnnxApr(o.model, self.ort_threads)
+            why = "no pool thread ids" if handoff_supported() else "needs Linux /proc, sched_setaffinity, 2+ CPUs"
             self.split = SplitChoice(self.ort_threads, self.cv_threads, "overlap", self.split.source,
-                                     self.split.candidates_ms, "hand-off unavailable here (no pool thread ids)")  # fmt: skip
+                                     self.split.candidates_ms, f"hand-off unavailable here ({why})")  # fmt: skip
         cv2.setNumThreads(self.cv_threads)
         self.matcher.count(np.zeros((2, 128), np.uint8), np.ones((2, 128), np.uint8), 0.7)  # warm-up
 
