@@ -159,6 +159,31 @@ def _add_unity(sub):
     p.add_argument("--image-root", help="with --simulate: folder the frame names are relative to")
     p.add_argument("--mode", default="fast", choices=["paper", "fast"], help="with --simulate: the pipeline to run")
     p.add_argument(
+        "--app",
+        action="store_true",
+        help="with --simulate: drive the bundle's KsAprLocalizer MonoBehaviour (Start, TrySubmit + Update ticks, "
+        "OnDestroy) instead of the pipeline alone",
+    )
+    p.add_argument(
+        "--faults",
+        default="",
+        metavar="KINDS",
+        help="with --simulate --app: 'all' or a comma list of texture, missing_model, verify_exception, "
+        "no_candidate_run, destroy_in_flight",
+    )
+    p.add_argument(
+        "--opencv-layout",
+        default="3.0.2",
+        choices=["3.0.2", "3.0.4"],
+        help="with --simulate --app: the OpenCV for Unity API layout to compile against (3.0.0–3.0.2, or 3.0.4)",
+    )
+    p.add_argument(
+        "--orientation",
+        choices=["landscape_left", "portrait", "landscape_right", "portrait_upside_down"],
+        help="the orientation the APR was trained in, relative to the camera sensor's landscape image "
+        "(default: the model's metadata, else landscape_left); recorded in manifest.json",
+    )
+    p.add_argument(
         "--allow-convention-mismatch", action="store_true", help="bundle a model and database that disagree on frames"
     )
     add_json(p, "the bundle (or verification) report")
@@ -173,6 +198,17 @@ def run_unity(a) -> int:
 
         if not (a.pred and a.image_root):
             raise BundleError("--simulate needs --pred POSES and --image-root DIR")
+        if a.app:
+            from ksapr.unity_bridge.app_sim import simulate_app, summary
+
+            rep = simulate_app(a.simulate, a.pred, a.image_root, a.mode, a.faults, layout=a.opencv_layout)
+            if a.json:
+                print(dumps(rep))
+                return 0
+            print(summary(rep))
+            return 0
+        if a.faults:
+            raise BundleError("--faults needs --app (faults are injected into the MonoBehaviour)")
         s = simulate(a.simulate, a.pred, a.image_root, a.mode)
         if a.json:
             print(dumps(s.to_dict()))
@@ -200,7 +236,7 @@ def run_unity(a) -> int:
         return 0
     if not (a.model and a.db and a.out):
         raise BundleError("need --model, --db and --out (or --verify DIR)")
-    rep = build_bundle(a.model, a.db, a.out, a.zip, a.allow_convention_mismatch)
+    rep = build_bundle(a.model, a.db, a.out, a.zip, a.allow_convention_mismatch, orientation=a.orientation)
     if a.json:
         print(dumps(rep.to_dict()))
         return 0

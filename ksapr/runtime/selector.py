@@ -84,6 +84,7 @@ class Reason(_StrEnum):
     INVALID_POSE = "invalid_pose"  # the APR output is not a finite pose with a normalisable quaternion
     BAD_IMAGE = "bad_image"  # the frame could not be read or is not an image
     BAD_DATABASE = "bad_database"  # the database failed a check while this frame read it (e.g. a checksum)
+    ERROR = "error"  # a stage outside the pipeline threw (device component: texture, model, readback); see Error
 
 
 REASONS = tuple(r.value for r in Reason)

@@ -1,9 +1,12 @@
 """``ksapr-export unity``: the bundle a Unity + OpenCVforUnity app drops into its project, and its verifier.
 
-Layout::
+Layout (the scripts are a Unity Package Manager package, added with "Add package from disk")::
 
     DIR/Assets/StreamingAssets/KSAPR/<scene>/model.onnx, database.ksdb, manifest.json
-    DIR/Assets/KSAPR/Scripts/KsAprDatabase.cs, KsAprRetrieval.cs, PoseConversion.cs, KsAprLocalizer.cs
+    DIR/Packages/com.ksapr.localizer.<scene>/package.json
+    DIR/Packages/com.ksapr.localizer.<scene>/Runtime/KsApr.Runtime.asmdef, KsAprDatabase.cs, KsAprRetrieval.cs,
+        PoseConversion.cs, KsAprPipeline.cs, KsAprLocalizer.cs
+    DIR/Packages/com.ksapr.localizer.<scene>/Samples~/KsAprScene/KsAprSceneSample.cs
     DIR/README.md
 """
 
@@ -30,7 +33,63 @@ HERE = Path(__file__).parent
 TEMPLATES = HERE / "templates"
 SCHEMA = HERE / "manifest.schema.json"
 SCRIPTS = ("KsAprDatabase.cs", "KsAprRetrieval.cs", "PoseConversion.cs", "KsAprPipeline.cs", "KsAprLocalizer.cs")
+SAMPLE = "KsAprSceneSample.cs"  # Samples~/KsAprScene/: the scene script (a template like the scripts)
 MANIFEST_VERSION = 1
+# Orientations an APR can be trained in, relative to the camera sensor's landscape image (what
+# AR Foundation's XRCpuImage hands over); KsAprLocalizer rotates XRCpuImage frames accordingly.
+ORIENTATIONS = ("landscape_left", "portrait", "landscape_right", "portrait_upside_down")
+# The UPM package's dependencies and their minimum versions: Inference Engine 2.2 is the first release
+# named com.unity.ai.inference (namespace Unity.InferenceEngine; formerly com.unity.sentis / Unity.Sentis);
+# AR Foundation 5.1 (XRCpuImage.ConversionParams / Convert(params, IntPtr, int), Unity 2022.3 LTS).
+PACKAGE_DEPENDENCIES = {"com.unity.ai.inference": "2.2.0", "com.unity.xr.arfoundation": "5.1.0"}
+UNITY_MIN = "2022.3"
+# OpenCV for Unity (Asset Store, Enox Software) is referenced by its assembly; 3.0.4 (OpenCV 5) renamed
+# Features2dModule to FeaturesModule and moved Texture2DToMat to OpenCVMatUnityUtils: the .asmdef's
+# version define selects the layout when OpenCV for Unity is installed as a package.
+OPENCV_PACKAGE = "com.enoxsoftware.opencvforunity"
+OPENCV_3_0_4_DEFINE = "KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER"
+
+
+def package_name(scene: str) -> str:
+    """The UPM package name for a scene (lowercase reverse-domain, as Unity requires)."""
+    return "com.ksapr.localizer." + (re.sub(r"[^a-z0-9]+", "-", scene.lower()).strip("-") or "scene")
+
+
+def scripts_dir(root: Path) -> Path:
+    """Where a bundle keeps its C# scripts: the package's Runtime/ folder (the one package under Packages/)."""
+    found = sorted(root.glob("Packages/com.ksapr.localizer.*/Runtime"))
+    return found[0] if len(found) == 1 else root / "Packages" / "com.ksapr.localizer.MISSING" / "Runtime"
+
+
+def package_json(scene: str) -> dict:
+    return {
+        "name": package_name(scene),
+        "version": __version__,
+        "displayName": f"KS-APR localizer ({scene})",
+        "description": f"KS-APR keyframe selection for absolute pose regression, scene {scene} (ksapr {__version__}). "
+        "Needs OpenCV for Unity 3.0.x (Enox Software, Asset Store).",
+        "unity": UNITY_MIN,
+        "dependencies": dict(PACKAGE_DEPENDENCIES),
+        "samples": [{"displayName": "KS-APR scene", "description": "AR Foundation camera → KsAprLocalizer",
+                     "path": "Samples~/KsAprScene"}],  # fmt: skip
+        "author": {"name": "ksapr"},
+    }
+
+
+def runtime_asmdef() -> dict:
+    return {
+        "name": "KsApr.Runtime",
+        "rootNamespace": "KsApr",
+        "references": ["Unity.InferenceEngine", "Unity.XR.ARFoundation", "Unity.XR.ARSubsystems", "OpenCVForUnity"],
+        "includePlatforms": [],
+        "excludePlatforms": [],
+        "allowUnsafeCode": False,
+        "overrideReferences": False,
+        "autoReferenced": True,
+        "defineConstraints": [],
+        "versionDefines": [{"name": OPENCV_PACKAGE, "expression": "3.0.4", "define": OPENCV_3_0_4_DEFINE}],
+        "noEngineReferences": False,
+    }
 
 
 def _scene_name(s: str) -> str:
@@ -110,7 +169,15 @@ def _model_and_db(model: str, db_path: str):
     return apr, db, lint
 
 
-def build_manifest(apr, db, lint, scene: str, files: dict) -> dict:
+def model_orientation(apr) -> str:
+    """The orientation the model records (``ksapr.orientation`` / ``orientation`` metadata), else the sensor's."""
+    o = apr.info.metadata.get("orientation", "landscape_left")
+    if o not in ORIENTATIONS:
+        raise BundleError(f"the model's metadata records orientation {o!r}; expected one of {', '.join(ORIENTATIONS)}")
+    return o
+
+
+def build_manifest(apr, db, lint, scene: str, files: dict, orientation: str | None = None) -> dict:
     info = apr.info
     meta = db.metadata
     inp = apr.session.get_inputs()[0]
@@ -120,6 +187,8 @@ def build_manifest(apr, db, lint, scene: str, files: dict) -> dict:
         "ksapr_version": __version__,
         "scene": scene,
         "files": files,
+        "orientation": orientation or model_orientation(apr),
+        "package": {"name": package_name(scene), "version": __version__},
         "model": {
             "file": "model.onnx",
             "architecture": info.architecture,
@@ -170,7 +239,12 @@ def build_bundle(
     zip_: bool = False,
     allow_convention_mismatch: bool = False,
     warn=lambda s: print(s, file=sys.stderr),
+    orientation: str | None = None,
 ) -> BundleReport:
+    """``orientation``: the orientation the APR was trained in (one of :data:`ORIENTATIONS`; default the
+    model's metadata, else ``landscape_left``, the sensor's); recorded in the manifest."""
+    if orientation is not None and orientation not in ORIENTATIONS:
+        raise BundleError(f"--orientation must be one of {', '.join(ORIENTATIONS)}, got {orientation!r}")
     out = Path(out)
     zip_out = Path(str(out) + ".zip") if zip_ else None
     check_output(out, "bundle", (model, db_path))  # a Unity project or any other folder is never replaced
@@ -201,22 +275,29 @@ def build_bundle(
         "FEAT_RESIZE": int(meta["resize"]),
         "FEAT_CROP": int(meta["crop"]),
     }
+    orientation = orientation or model_orientation(apr)
     with atomic_dir(out) as tmp:
         assets = tmp / "Assets" / "StreamingAssets" / "KSAPR" / scene
-        scripts = tmp / "Assets" / "KSAPR" / "Scripts"
+        pkg = tmp / "Packages" / package_name(scene)
+        scripts = pkg / "Runtime"
+        sample = pkg / "Samples~" / "KsAprScene"
         assets.mkdir(parents=True)
         scripts.mkdir(parents=True)
+        sample.mkdir(parents=True)
         shutil.copyfile(model, assets / "model.onnx")
         (assets / "database.ksdb").write_bytes(db.raw_bytes())  # exactly the bytes that were verified
         for name in SCRIPTS:
             (scripts / name).write_text(render_script(name, values))
-        (tmp / "README.md").write_text(bundle_readme(scene, values, lint))
+        (sample / SAMPLE).write_text(render_script(SAMPLE, values))
+        (pkg / "package.json").write_text(json.dumps(package_json(scene), indent=2) + "\n")
+        (scripts / "KsApr.Runtime.asmdef").write_text(json.dumps(runtime_asmdef(), indent=2) + "\n")
+        (tmp / "README.md").write_text(bundle_readme(scene, values, lint, orientation))
         files = {
             str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": sha256(p)}
             for p in sorted(tmp.rglob("*"))
             if p.is_file()
         }
-        manifest = build_manifest(apr, db, lint, scene, files)
+        manifest = build_manifest(apr, db, lint, scene, files, orientation)
         (assets / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     db.close()
     zip_path = None
@@ -251,7 +332,7 @@ def read_manifest(root: Path) -> tuple[Path, dict]:
     return mpath, man
 
 
-def _file_problems(root: Path, mpath: Path, files: dict) -> list[str]:
+def _file_problems(root: Path, mpath: Path, files: dict, man_scene: str = "") -> list[str]:
     scene_rel = mpath.parent.relative_to(root).as_posix()
     bad = []
     base = root.resolve()
@@ -265,7 +346,9 @@ def _file_problems(root: Path, mpath: Path, files: dict) -> list[str]:
             bad.append(f"{rel}: {p.stat().st_size} bytes, manifest says {f.get('bytes')}")
         elif sha256(p) != f.get("sha256"):
             bad.append(f"{rel}: sha256 differs from the manifest")
-    required = [f"Assets/KSAPR/Scripts/{s}" for s in SCRIPTS]
+    pkg = f"Packages/{package_name(man_scene)}"
+    required = [f"{pkg}/Runtime/{s}" for s in (*SCRIPTS, "KsApr.Runtime.asmdef")]
+    required += [f"{pkg}/package.json", f"{pkg}/Samples~/KsAprScene/{SAMPLE}"]
     required += [f"{scene_rel}/model.onnx", f"{scene_rel}/database.ksdb", "README.md"]
     bad += [f"{r}: not in the manifest" for r in required if r not in files]
     extra = sorted(files_under(root) - set(files) - {mpath.relative_to(root).as_posix()})
@@ -282,8 +365,9 @@ def check_bundle(path: str, device_reader: bool = True) -> BundleVerification:
     files = man["files"]
     scene_dir = mpath.parent
     rep = BundleVerification(str(root), man["scene"], len(files), bool(man["unity"].get("compatible")))
-    rep.problems = _file_problems(root, mpath, files)
-    reader = root / "Assets/KSAPR/Scripts/KsAprDatabase.cs"
+    rep.problems = _file_problems(root, mpath, files, man["scene"])
+    rep.problems += package_problems(root, man["scene"])
+    reader = scripts_dir(root) / "KsAprDatabase.cs"
     if device_reader:
         from ksapr.unity_bridge.device import device_reader_verdict
 
@@ -303,7 +387,7 @@ def check_bundle(path: str, device_reader: bool = True) -> BundleVerification:
         if db.n == 0:
             rep.problems.append("the bundle's database holds no images")
             return rep
-        want = build_manifest(apr, db, lint, man["scene"], files)
+        want = build_manifest(apr, db, lint, man["scene"], files, man.get("orientation"))
         for key in ("model", "database", "params", "pose_frame", "camera_axes", "unity"):
             if want[key] != man.get(key):
                 rep.problems.append(f"manifest '{key}' does not match the files ({man.get(key)!r} vs {want[key]!r})")
@@ -323,6 +407,28 @@ def check_bundle(path: str, device_reader: bool = True) -> BundleVerification:
     return rep
 
 
+def package_problems(root: Path, scene: str) -> list[str]:
+    """The UPM package: package.json parses and names the package, the kit's version and the dependencies
+    with their minimum versions; the runtime .asmdef parses and names the assembly."""
+    pkg = root / "Packages" / package_name(scene)
+    out = []
+    try:
+        pj = json.loads((pkg / "package.json").read_text())
+    except (OSError, ValueError) as e:
+        return [f"{pkg.relative_to(root)}/package.json: unreadable ({e})"]
+    want = package_json(scene)
+    for k in ("name", "version", "dependencies"):
+        if pj.get(k) != want[k]:
+            out.append(f"{pkg.relative_to(root)}/package.json: '{k}' is {pj.get(k)!r}, expected {want[k]!r}")
+    try:
+        asm = json.loads((pkg / "Runtime" / "KsApr.Runtime.asmdef").read_text())
+        if asm.get("name") != "KsApr.Runtime":
+            out.append(f"{pkg.relative_to(root)}/Runtime/KsApr.Runtime.asmdef: 'name' is {asm.get('name')!r}")
+    except (OSError, ValueError) as e:
+        out.append(f"{pkg.relative_to(root)}/Runtime/KsApr.Runtime.asmdef: unreadable ({e})")
+    return out
+
+
 def verify_bundle(path: str, device_reader: bool = True) -> BundleVerification:
     """:func:`check_bundle`, raising :class:`BundleError` with every problem (the C# reader's
     failure included; an unavailable mono is reported, not a failure)."""
@@ -332,35 +438,49 @@ def verify_bundle(path: str, device_reader: bool = True) -> BundleVerification:
     return rep
 
 
-def bundle_readme(scene: str, v: dict, lint) -> str:
+def bundle_readme(scene: str, v: dict, lint, orientation: str = "landscape_left") -> str:
     compat = "passes" if lint.ok else "FAILS (" + "; ".join(lint.problems) + ")"
+    pkg = package_name(scene)
+    deps = ", ".join(f"`{k}` ≥ {ver}" for k, ver in PACKAGE_DEPENDENCIES.items())
     return f"""# KS-APR bundle for scene `{scene}` (ksapr {__version__})
 
 ## Packages
-- Unity Inference Engine (`com.unity.ai.inference`, formerly Sentis) — runs `model.onnx` (opset ≤ 15).
-  The model {compat} the Sentis operator lint. Alternative: the onnxruntime-unity plugin, which
-  can load `model.onnx` (or an int8 / ORT-format export) straight from StreamingAssets.
-- OpenCV for Unity 3.x (Enox Software): `OpenCVForUnity.CoreModule`, `.Features2dModule`
-  (SIFT, BFMatcher / DescriptorMatcher), `.ImgcodecsModule`, `.ImgprocModule`, `.UnityIntegration`.
-- AR Foundation (ARKit / ARCore) for tracking between keyframes.
+- Unity Inference Engine (`com.unity.ai.inference` ≥ 2.2, namespace `Unity.InferenceEngine`; formerly
+  Sentis) — runs `model.onnx` (opset ≤ 15). The model {compat} the Sentis / Inference Engine operator lint.
+- AR Foundation (`com.unity.xr.arfoundation` ≥ 5.1, ARKit / ARCore) — camera images (`XRCpuImage`) and
+  tracking between keyframes.
+- OpenCV for Unity 3.0.x (Enox Software, Asset Store): 3.0.0–3.0.2 (`Features2dModule`,
+  `OpenCVMatUtils`) or 3.0.4 (OpenCV 5: `FeaturesModule`, `OpenCVMatUnityUtils`). The package's
+  `.asmdef` selects 3.0.4's names with the define `{OPENCV_3_0_4_DEFINE}` when OpenCV for Unity is
+  installed as the package `{OPENCV_PACKAGE}` ≥ 3.0.4; if you imported it as an asset, add that define
+  under Player Settings → Scripting Define Symbols yourself (3.0.4 only). The `.asmdef` references the
+  assembly `OpenCVForUnity`.
 
 ## Steps
-1. Copy `Assets/` into your project (`Assets/StreamingAssets/KSAPR/{scene}/` holds the model, the
-   database and `manifest.json`; `Assets/KSAPR/Scripts/` the C# scripts).
-2. Inference Engine imports ONNX only from the Assets folder proper: copy `model.onnx` to e.g.
+1. Package Manager → "+" → **Add package from disk…** → choose `Packages/{pkg}/package.json`
+   (the dependencies {deps} are resolved by the Package Manager).
+2. Copy `Assets/StreamingAssets/KSAPR/{scene}/` (model, database, `manifest.json`) into your project's
+   `Assets/StreamingAssets/KSAPR/{scene}/`, as it is: the component reads it at start (on Android with
+   `UnityWebRequest`, extracting `database.ksdb` once to `persistentDataPath`, checked against the
+   manifest's SHA-256; the database stays on disk and is read on demand).
+3. Inference Engine imports ONNX only from the Assets folder proper: copy `model.onnx` to e.g.
    `Assets/KSAPR/Models/` and assign it to the `modelAsset` field of `KsAprLocalizer`.
-3. Add `KsAprLocalizer` to a GameObject; set `arCamera` to the AR Camera's transform (XR Origin).
-4. Each camera frame (e.g. from `ARCameraManager.TryAcquireLatestCpuImage`, converted to a
-   `Texture2D`): call `TrySubmit(texture, name)` — it never blocks and returns false while a frame is
-   in flight (that frame is dropped). Subscribe to `OnResult(FrameResult)` (keyframe, reason, matches,
-   database index, per-stage ms) and `OnPose(position, rotation, isKeyframe)`: keyframes carry the
-   verified APR pose, other frames the pose bridged by AR tracking. `mode` = `fast` (stored descriptors,
-   query SIFT on a worker thread while the APR runs on the GPU) or `paper`.
-5. On Android, StreamingAssets are inside the APK: load `database.ksdb` with `UnityWebRequest`
-   and pass the bytes to `KsAprDatabase.Load`.
+4. Add `KsAprLocalizer` to a GameObject; set `arCamera` to the AR Camera's transform (XR Origin).
+   Package Manager → this package → Samples → import "KS-APR scene" for `KsAprSceneSample`, which feeds
+   `ARCameraManager` frames to the localizer.
+5. Each camera frame: `TrySubmit(XRCpuImage, name)` (AR Foundation's CPU image in the sensor's orientation;
+   rotated to `{orientation}`, the orientation the APR was trained in, recorded in `manifest.json` —
+   set it with `ksapr-export unity --orientation`), or `TrySubmit(Texture2D, name)` for a readable, upright
+   RGBA32 texture. It never blocks and returns false while a frame is in flight (that frame is dropped).
+   Subscribe to `OnResult(FrameResult)` (keyframe, reason, matches, database index, per-stage ms; reason
+   `error` when a stage threw — the next frame works) and `OnPose(position, rotation, isKeyframe)`:
+   keyframes carry the verified APR pose, other frames the pose bridged by AR tracking from the
+   camera pose recorded at capture. `mode` = `fast` (stored descriptors, query SIFT on a worker thread
+   while the APR runs on the GPU) or `paper`.
 
 ## What the scripts do
-- `KsAprDatabase.cs`: dependency-free `.ksdb` reader (bounds checks, identifier, version, CRC32).
+- `KsAprDatabase.cs`: dependency-free `.ksdb` reader (bounds checks, identifier, version, CRC32); `Open(Stream)`
+  keeps the file on disk (header, poses and index in memory, blobs on demand through a bounded cache).
 - `KsAprRetrieval.cs`: paper Algorithm 1, exactly as the Python runtime (last of equal minima wins).
 - `PoseConversion.cs`: dataset camera-to-world pose → Unity (left-handed, Y up): world Y flipped,
   camera axes from the database's `camera_axes`.
@@ -371,5 +491,6 @@ def bundle_readme(scene: str, v: dict, lint) -> str:
 - `KsAprLocalizer.cs`: the MonoBehaviour: APR (Inference Engine, async readback) ∥ query SIFT → ratio
   {v["RATIO"]} → keyframe iff ≥ γ = {v["GAMMA"]} good matches (d_th {v["D_TH"]}).
   Model input {v["INPUT_H"]}×{v["INPUT_W"]} RGB in [0, 1] ({v["PREPROCESS_RULE"]}); feature images
-  {v["FEAT_RESIZE"]}² → centre crop {v["FEAT_CROP"]}², gray.
+  {v["FEAT_RESIZE"]}² → centre crop {v["FEAT_CROP"]}², gray. At most one query SIFT runs at any moment
+  ("defer, never drop"); `ksapr-export unity --simulate DIR --app` runs this very component under mono.
 """

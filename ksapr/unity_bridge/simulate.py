@@ -2,7 +2,7 @@
 the Python reference on the same frames; report agreement, match-count differences, the APR input
 difference and per-stage timings of both.
 
-The C# that runs is the bundle's (``Assets/KSAPR/Scripts/KsAprPipeline.cs``, ``KsAprDatabase.cs``,
+The C# that runs is the bundle's (``Packages/<package>/Runtime/KsAprPipeline.cs``, ``KsAprDatabase.cs``,
 ``KsAprRetrieval.cs``), compiled with ``sim/OpenCVForUnityShim.cs`` (OpenCV for Unity 3.x's API on
 native OpenCV through ``libksapr_cv_shim.so``) and the driver ``sim/KsAprSimulate.cs``, which feeds APR
 poses from a pose file (the pose-source seam).  Needs Debian's mono-mcs, mono-runtime, g++ and
@@ -76,14 +76,8 @@ def _digest(*paths: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def build(bundle: Path) -> tuple[Path, Path]:
-    """(folder holding libksapr_cv_shim.so, KsAprSimulate.exe built from the bundle's scripts)."""
-    tools = _tools()
-    scripts = bundle / "Assets" / "KSAPR" / "Scripts"
-    srcs = [scripts / n for n in ("KsAprDatabase.cs", "KsAprRetrieval.cs", "KsAprPipeline.cs")]
-    for s in srcs:
-        if not s.is_file():
-            raise BundleError(f"{bundle}: the bundle lacks {s.relative_to(bundle)}; rebuild it with this ksapr")
+def build_shim(tools: dict) -> Path:
+    """The folder holding libksapr_cv_shim.so (built once per shim source)."""
     shim_src = SIM / "ksapr_cv_shim.cpp"
     libdir = CACHE / f"shim-{_digest(shim_src)}"
     lib = libdir / "libksapr_cv_shim.so"
@@ -95,19 +89,39 @@ def build(bundle: Path) -> tuple[Path, Path]:
         if r.returncode != 0:
             raise BundleError(f"building the OpenCV shim failed: {(r.stdout + r.stderr).strip()[-400:]}")
         tmp.replace(lib)
-    cs = [SIM / "KsAprSimulate.cs", SIM / "OpenCVForUnityShim.cs", *srcs]
-    exe = CACHE / f"sim-{_digest(*cs)}.exe"
+    return libdir
+
+
+def compile_cs(tools: dict, cs: list, defines: list, prefix: str) -> Path:
+    """An exe compiled by mcs from ``cs`` with ``defines`` (cached by sources and defines)."""
+    h = _digest(*cs) + hashlib.sha256(" ".join(defines).encode()).hexdigest()[:8]
+    exe = CACHE / f"{prefix}-{h}.exe"
     if not exe.is_file():
         CACHE.mkdir(parents=True, exist_ok=True)
         tmp = exe.with_name(f".{exe.name}.{os.getpid()}")
         r = subprocess.run(
-            [tools["mcs"], "-nologo", "-optimize+", f"-out:{tmp}", *map(str, cs)], capture_output=True, text=True
+            [tools["mcs"], "-nologo", "-optimize+", *defines, f"-out:{tmp}", *map(str, cs)], capture_output=True, text=True
         )
         if r.returncode != 0:
             raise BundleError(
                 f"the bundle's C# does not compile against the shim: {(r.stdout + r.stderr).strip()[-600:]}"
             )
         tmp.replace(exe)
+    return exe
+
+
+def build(bundle: Path) -> tuple[Path, Path]:
+    """(folder holding libksapr_cv_shim.so, KsAprSimulate.exe built from the bundle's scripts)."""
+    from ksapr.unity_bridge.bundle import scripts_dir
+
+    tools = _tools()
+    scripts = scripts_dir(bundle)
+    srcs = [scripts / n for n in ("KsAprDatabase.cs", "KsAprRetrieval.cs", "KsAprPipeline.cs")]
+    for s in srcs:
+        if not s.is_file():
+            raise BundleError(f"{bundle}: the bundle lacks {s.relative_to(bundle)}; rebuild it with this ksapr")
+    libdir = build_shim(tools)
+    exe = compile_cs(tools, [SIM / "KsAprSimulate.cs", SIM / "OpenCVForUnityShim.cs", *srcs], [], "sim")
     return libdir, exe
 
 

@@ -1,9 +1,16 @@
 // ksapr — the subset of the OpenCV for Unity 3.x API (Enox Software) that the bundle's scripts use,
 // implemented on native OpenCV through libksapr_cv_shim.so (P/Invoke), so that the very scripts that
 // ship run under mono with real OpenCV.  Namespaces, class and method names and signatures follow the
-// vendor's reference ("OpenCV for Unity 3.0.2" class reference, enoxsoftware.github.io/OpenCVForUnity/
-// doc/html: CoreModule.Mat, Features2dModule.SIFT / Feature2D / DescriptorMatcher, ImgcodecsModule.
-// Imgcodecs, ImgprocModule.Imgproc), which mirror OpenCV's Java bindings.  Not shipped in the bundle.
+// vendor's reference (enoxsoftware.github.io/OpenCVForUnity/doc/html, "OpenCV for Unity 3.0.2" and
+// "3.0.4": CoreModule.Mat / MatOfKeyPoint / MatOfDMatch, Features2dModule (3.0.0–3.0.2) or
+// FeaturesModule (3.0.4, OpenCV 5) SIFT / Feature2D / DescriptorMatcher, ImgcodecsModule.Imgcodecs,
+// ImgprocModule.Imgproc), which mirror OpenCV's Java bindings — and so do its checks: a disposed Mat
+// throws ObjectDisposedException, Mat.get/put throw CvException unless the array's element type
+// matches the Mat's depth, MatOfKeyPoint is N×1 CV_32FC(7), MatOfDMatch N×1 CV_32FC4 with native rows,
+// knnMatch hands back one native MatOfDMatch per query row (the caller disposes them).
+// Compile with -define:KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER for the 3.0.4 layout.
+// Simulator probes (not vendor API): Native.ks_live_mats (live native Mats), SIFT concurrency, and
+// SimFaults (inject an exception into the next knnMatch / detectAndCompute).  Not shipped in the bundle.
 using System;
 using System.Collections.Generic;
 using System.Runtime.InteropServices;
@@ -40,6 +47,19 @@ namespace OpenCVForUnity.CoreModule
         [DllImport(L)] public static extern IntPtr ks_matcher_create(int type);
         [DllImport(L)] public static extern void ks_matcher_free(IntPtr m);
         [DllImport(L)] public static extern int ks_knn_match(IntPtr m, IntPtr q, IntPtr t, int k, int[] count, int[] qi, int[] ti, int[] ii, float[] d);
+        [DllImport(L)] public static extern int ks_knn_match_mats(IntPtr m, IntPtr q, IntPtr t, int k, IntPtr[] rows, int cap);
+        [DllImport(L)] public static extern int ks_mat_create(IntPtr m, int rows, int cols, int type);
+        [DllImport(L)] public static extern int ks_mat_copy_to(IntPtr s, IntPtr d);
+        [DllImport(L)] public static extern IntPtr ks_mat_data(IntPtr m);
+        [DllImport(L)] public static extern int ks_mat_continuous(IntPtr m);
+        [DllImport(L)] public static extern long ks_mat_elem_size(IntPtr m);
+        [DllImport(L)] public static extern int ks_flip(IntPtr s, IntPtr d, int code);
+        [DllImport(L)] public static extern int ks_rotate(IntPtr s, IntPtr d, int code);
+        [DllImport(L)] public static extern long ks_live_mats();
+        [DllImport(L)] public static extern long ks_live_mats_max();
+        [DllImport(L)] public static extern void ks_live_mats_reset_max();
+        [DllImport(L)] public static extern int ks_sift_max_concurrent();
+        [DllImport(L)] public static extern void ks_sift_reset_max();
 
         public static int Check(int rc)
         {
@@ -50,16 +70,45 @@ namespace OpenCVForUnity.CoreModule
 
     public class CvException : Exception { public CvException(string m) : base(m) { } }
 
+    /// Simulator-only fault injection (not vendor API): the next N calls throw CvException.
+    public static class SimFaults
+    {
+        public static int KnnMatch, DetectAndCompute;
+        internal static void Maybe(ref int counter, string what)
+        {
+            if (System.Threading.Interlocked.Decrement(ref counter) >= 0) throw new CvException("injected fault in " + what);
+            System.Threading.Interlocked.Exchange(ref counter, 0);
+        }
+    }
+
+    /// Simulator probes (not vendor API).
+    public static class SimProbe
+    {
+        public static long LiveMats { get { return Native.ks_live_mats(); } }
+        public static long LiveMatsMax { get { return Native.ks_live_mats_max(); } }
+        public static void ResetLiveMatsMax() { Native.ks_live_mats_reset_max(); }
+        public static int SiftMaxConcurrent { get { return Native.ks_sift_max_concurrent(); } }
+        public static void ResetSiftMax() { Native.ks_sift_reset_max(); }
+        public static int FinalizedUndisposed;  // Mats the GC freed that nobody disposed (a leak in Unity too)
+    }
+
     public static class Core
     {
+        public const int ROTATE_90_CLOCKWISE = 0, ROTATE_180 = 1, ROTATE_90_COUNTERCLOCKWISE = 2;
         /// The native library's version (OpenCVForUnity: Core.VERSION).
         public static string VERSION { get { return Marshal.PtrToStringAnsi(Native.ks_version()); } }
         public static void setNumThreads(int nthreads) { Native.ks_set_num_threads(nthreads); }
+        public static void flip(Mat src, Mat dst, int flipCode) { Native.Check(Native.ks_flip(src.Ptr, dst.Ptr, flipCode)); }
+        public static void rotate(Mat src, Mat dst, int rotateCode) { Native.Check(Native.ks_rotate(src.Ptr, dst.Ptr, rotateCode)); }
     }
 
     public static class CvType
     {
-        public const int CV_8U = 0, CV_32F = 5, CV_8UC1 = 0, CV_8UC3 = 16, CV_8UC4 = 24, CV_32FC1 = 5, CV_32FC3 = 21;
+        public const int CV_8U = 0, CV_8S = 1, CV_32F = 5, CV_8UC1 = 0, CV_8UC3 = 16, CV_8UC4 = 24, CV_32FC1 = 5, CV_32FC3 = 21, CV_32FC4 = 29;
+        public static int makeType(int depth, int channels) { return (depth & 7) + ((channels - 1) << 3); }
+        public static int CV_32FC(int ch) { return makeType(CV_32F, ch); }
+        public static int depth(int type) { return type & 7; }
+        public static int channels(int type) { return (type >> 3) + 1; }
         public static int ELEM_SIZE(int type)
         {
             int depth = type & 7, cn = (type >> 3) + 1;
@@ -77,23 +126,43 @@ namespace OpenCVForUnity.CoreModule
         internal Mat(IntPtr p) { if (p == IntPtr.Zero) Native.Check(-1); nativeObj = p; }
         public Mat() : this(Native.ks_mat_new()) { }
         public Mat(int rows, int cols, int type) : this(Native.ks_mat_new_size(rows, cols, type)) { }
-        public Mat(Mat m, Rect roi) : this(Native.ks_mat_roi(m.nativeObj, roi.x, roi.y, roi.width, roi.height)) { }
-        public IntPtr getNativeObjAddr() { return nativeObj; }
-        public int rows() { return Native.ks_mat_rows(nativeObj); }
-        public int cols() { return Native.ks_mat_cols(nativeObj); }
-        public int type() { return Native.ks_mat_type(nativeObj); }
-        public int channels() { return (type() >> 3) + 1; }
+        public Mat(Mat m, Rect roi) : this(Native.ks_mat_roi(m.Ptr, roi.x, roi.y, roi.width, roi.height)) { }
+        /// The native handle; a disposed Mat throws, as the vendor's ThrowIfDisposed.
+        internal IntPtr Ptr { get { ThrowIfDisposed(); return nativeObj; } }
+        public bool IsDisposed { get { return nativeObj == IntPtr.Zero; } }
+        public void ThrowIfDisposed() { if (nativeObj == IntPtr.Zero) throw new ObjectDisposedException(GetType().FullName); }
+        public IntPtr getNativeObjAddr() { return Ptr; }
+        public long dataAddr() { return (long)Native.ks_mat_data(Ptr); }
+        public int rows() { return Native.ks_mat_rows(Ptr); }
+        public int cols() { return Native.ks_mat_cols(Ptr); }
+        public int type() { return Native.ks_mat_type(Ptr); }
+        public int depth() { return CvType.depth(type()); }
+        public int channels() { return CvType.channels(type()); }
+        public long elemSize() { return Native.ks_mat_elem_size(Ptr); }
+        public bool isContinuous() { return Native.ks_mat_continuous(Ptr) != 0; }
         public bool empty() { return rows() == 0 || cols() == 0; }
         public long total() { return (long)rows() * cols(); }
-        public Mat clone() { return new Mat(Native.ks_mat_clone(nativeObj)); }
-        public int get(int row, int col, byte[] data) { return Native.Check(Native.ks_mat_get(nativeObj, row, col, data, data.Length)); }
-        public int get(int row, int col, float[] data) { return Native.Check(Native.ks_mat_get(nativeObj, row, col, data, 4L * data.Length)); }
-        public int put(int row, int col, byte[] data) { return Native.Check(Native.ks_mat_put(nativeObj, row, col, data, data.Length)); }
-        public int put(int row, int col, float[] data) { return Native.Check(Native.ks_mat_put(nativeObj, row, col, data, 4L * data.Length)); }
-        public void convertTo(Mat m, int rtype) { Native.Check(Native.ks_mat_convert(nativeObj, m.nativeObj, rtype, 1.0, 0.0)); }
-        public void convertTo(Mat m, int rtype, double alpha) { Native.Check(Native.ks_mat_convert(nativeObj, m.nativeObj, rtype, alpha, 0.0)); }
+        public void create(int rows, int cols, int type) { Native.Check(Native.ks_mat_create(Ptr, rows, cols, type)); }
+        public Mat clone() { return new Mat(Native.ks_mat_clone(Ptr)); }
+        public void copyTo(Mat m) { Native.Check(Native.ks_mat_copy_to(Ptr, m.Ptr)); }
+        // As the vendor: the array must be a multiple of the channel count and match the Mat's depth.
+        void CheckArray(int len, bool bytes)
+        {
+            int t = type();
+            if (len % CvType.channels(t) != 0)
+                throw new CvException("Provided data element number (" + len + ") should be multiple of the Mat channels count (" + CvType.channels(t) + ")");
+            int d = CvType.depth(t);
+            if (bytes ? !(d == CvType.CV_8U || d == CvType.CV_8S) : d != CvType.CV_32F)
+                throw new CvException("Mat data type is not compatible: " + t);
+        }
+        public int get(int row, int col, byte[] data) { CheckArray(data.Length, true); return Native.Check(Native.ks_mat_get(Ptr, row, col, data, data.Length)); }
+        public int get(int row, int col, float[] data) { CheckArray(data.Length, false); return Native.Check(Native.ks_mat_get(Ptr, row, col, data, 4L * data.Length)); }
+        public int put(int row, int col, byte[] data) { CheckArray(data.Length, true); return Native.Check(Native.ks_mat_put(Ptr, row, col, data, data.Length)); }
+        public int put(int row, int col, float[] data) { CheckArray(data.Length, false); return Native.Check(Native.ks_mat_put(Ptr, row, col, data, 4L * data.Length)); }
+        public void convertTo(Mat m, int rtype) { Native.Check(Native.ks_mat_convert(Ptr, m.Ptr, rtype, 1.0, 0.0)); }
+        public void convertTo(Mat m, int rtype, double alpha) { Native.Check(Native.ks_mat_convert(Ptr, m.Ptr, rtype, alpha, 0.0)); }
         public virtual void Dispose() { if (nativeObj != IntPtr.Zero) { Native.ks_mat_free(nativeObj); nativeObj = IntPtr.Zero; } GC.SuppressFinalize(this); }
-        ~Mat() { if (nativeObj != IntPtr.Zero) Native.ks_mat_free(nativeObj); }
+        ~Mat() { if (nativeObj != IntPtr.Zero) { System.Threading.Interlocked.Increment(ref SimProbe.FinalizedUndisposed); Native.ks_mat_free(nativeObj); } }
     }
 
     public class MatOfByte : Mat
@@ -105,14 +174,19 @@ namespace OpenCVForUnity.CoreModule
 
     public class KeyPoint { public double x, y; public float size, angle, response; public int octave, class_id; }
 
+    /// N×1, CV_32F, 7 channels (x, y, size, angle, response, octave, class_id), as the vendor's.
     public class MatOfKeyPoint : Mat
     {
+        const int _channels = 7;
+        public MatOfKeyPoint() { }
         public KeyPoint[] toArray()
         {
-            int n = rows();
-            var f = new float[7 * n];
-            if (n > 0) get(0, 0, f);
+            int n = (int)total();
             var o = new KeyPoint[n];
+            if (n == 0) return o;
+            if (type() != CvType.CV_32FC(_channels) || cols() != 1) throw new CvException("Incompatible Mat: MatOfKeyPoint needs N×1 CV_32FC7");
+            var f = new float[_channels * n];
+            get(0, 0, f);
             for (int i = 0; i < n; i++)
                 o[i] = new KeyPoint { x = f[7 * i], y = f[7 * i + 1], size = f[7 * i + 2], angle = f[7 * i + 3], response = f[7 * i + 4], octave = (int)f[7 * i + 5], class_id = (int)f[7 * i + 6] };
             return o;
@@ -126,15 +200,38 @@ namespace OpenCVForUnity.CoreModule
         public DMatch(int queryIdx, int trainIdx, int imgIdx, float distance) { this.queryIdx = queryIdx; this.trainIdx = trainIdx; this.imgIdx = imgIdx; this.distance = distance; }
     }
 
+    /// N×1, CV_32F, 4 channels (queryIdx, trainIdx, imgIdx, distance): a native Mat, as the vendor's.
     public class MatOfDMatch : Mat
     {
-        readonly DMatch[] items;
-        public MatOfDMatch(params DMatch[] a) { items = a; }
-        public DMatch[] toArray() { return (DMatch[])items.Clone(); }
+        const int _channels = 4;
+        public MatOfDMatch() { }
+        internal MatOfDMatch(IntPtr p) : base(p) { }
+        public MatOfDMatch(params DMatch[] a) : base(a.Length, 1, CvType.CV_32FC4)
+        {
+            if (a.Length == 0) return;
+            var f = new float[4 * a.Length];
+            for (int i = 0; i < a.Length; i++) { f[4 * i] = a[i].queryIdx; f[4 * i + 1] = a[i].trainIdx; f[4 * i + 2] = a[i].imgIdx; f[4 * i + 3] = a[i].distance; }
+            put(0, 0, f);
+        }
+        public DMatch[] toArray()
+        {
+            int n = (int)total();
+            var o = new DMatch[n];
+            if (n == 0) return o;
+            if (type() != CvType.CV_32FC4 || cols() != 1) throw new CvException("Incompatible Mat: MatOfDMatch needs N×1 CV_32FC4");
+            var f = new float[_channels * n];
+            get(0, 0, f);
+            for (int i = 0; i < n; i++) o[i] = new DMatch((int)f[4 * i], (int)f[4 * i + 1], (int)f[4 * i + 2], f[4 * i + 3]);
+            return o;
+        }
     }
 }
 
+#if KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER
+namespace OpenCVForUnity.FeaturesModule
+#else
 namespace OpenCVForUnity.Features2dModule
+#endif
 {
     using OpenCVForUnity.CoreModule;
 
@@ -143,7 +240,13 @@ namespace OpenCVForUnity.Features2dModule
         protected IntPtr nativeObj;
         public void detectAndCompute(Mat image, Mat mask, MatOfKeyPoint keypoints, Mat descriptors)
         {
-            Native.Check(Native.ks_sift_detect_and_compute(nativeObj, image.getNativeObjAddr(), mask == null ? IntPtr.Zero : mask.getNativeObjAddr(),
+            if (nativeObj == IntPtr.Zero) throw new ObjectDisposedException("SIFT");
+            if (image == null) throw new ArgumentNullException("image");
+            if (mask == null) throw new ArgumentNullException("mask");
+            if (keypoints == null) throw new ArgumentNullException("keypoints");
+            if (descriptors == null) throw new ArgumentNullException("descriptors");
+            SimFaults.Maybe(ref SimFaults.DetectAndCompute, "detectAndCompute");
+            Native.Check(Native.ks_sift_detect_and_compute(nativeObj, image.getNativeObjAddr(), mask.getNativeObjAddr(),
                 keypoints.getNativeObjAddr(), descriptors.getNativeObjAddr()));
         }
         public virtual void Dispose() { if (nativeObj != IntPtr.Zero) { Native.ks_sift_free(nativeObj); nativeObj = IntPtr.Zero; } }
@@ -174,16 +277,14 @@ namespace OpenCVForUnity.Features2dModule
         }
         public void knnMatch(Mat queryDescriptors, Mat trainDescriptors, List<MatOfDMatch> matches, int k)
         {
-            matches.Clear();
+            if (nativeObj == IntPtr.Zero) throw new ObjectDisposedException("DescriptorMatcher");
+            if (matches == null) throw new ArgumentNullException("matches");
+            SimFaults.Maybe(ref SimFaults.KnnMatch, "knnMatch");
             int n = queryDescriptors.rows();
-            var count = new int[n]; var qi = new int[n * k]; var ti = new int[n * k]; var ii = new int[n * k]; var d = new float[n * k];
-            int rows = Native.Check(Native.ks_knn_match(nativeObj, queryDescriptors.getNativeObjAddr(), trainDescriptors.getNativeObjAddr(), k, count, qi, ti, ii, d));
-            for (int i = 0; i < rows; i++)
-            {
-                var m = new DMatch[count[i]];
-                for (int j = 0; j < count[i]; j++) m[j] = new DMatch(qi[i * k + j], ti[i * k + j], ii[i * k + j], d[i * k + j]);
-                matches.Add(new MatOfDMatch(m));
-            }
+            var rows = new IntPtr[n];
+            int got = Native.Check(Native.ks_knn_match_mats(nativeObj, queryDescriptors.getNativeObjAddr(), trainDescriptors.getNativeObjAddr(), k, rows, n));
+            matches.Clear();
+            for (int i = 0; i < got; i++) matches.Add(new MatOfDMatch(rows[i]));
         }
         public void Dispose() { if (nativeObj != IntPtr.Zero) { Native.ks_matcher_free(nativeObj); nativeObj = IntPtr.Zero; } }
     }
@@ -210,7 +311,7 @@ namespace OpenCVForUnity.ImgprocModule
         public const int INTER_NEAREST = 0, INTER_LINEAR = 1, INTER_CUBIC = 2, INTER_AREA = 3;
         public const int COLOR_BGR2BGRA = 0, COLOR_RGBA2RGB = 1, COLOR_BGRA2BGR = 1, COLOR_BGR2RGB = 4, COLOR_RGB2BGR = 4,
             COLOR_BGR2GRAY = 6, COLOR_RGB2GRAY = 7, COLOR_GRAY2BGR = 8, COLOR_GRAY2RGB = 8, COLOR_BGRA2GRAY = 10,
-            COLOR_RGBA2GRAY = 11, COLOR_RGBA2BGR = 3, COLOR_BGRA2RGB = 3;
+            COLOR_RGBA2GRAY = 11, COLOR_RGBA2BGR = 3, COLOR_BGRA2RGB = 3, COLOR_BGR2RGBA = 2, COLOR_RGB2BGRA = 2;
         public static void cvtColor(Mat src, Mat dst, int code) { Native.Check(Native.ks_cvt_color(src.getNativeObjAddr(), dst.getNativeObjAddr(), code)); }
         public static void resize(Mat src, Mat dst, Size dsize, double fx, double fy, int interpolation)
         {

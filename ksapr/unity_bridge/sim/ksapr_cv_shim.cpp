@@ -6,6 +6,7 @@
 #include <opencv2/features2d.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <atomic>
 #include <cstring>
 #include <string>
 #include <vector>
@@ -18,15 +19,38 @@ extern "C" {
 const char* ks_version() { return CV_VERSION; }
 const char* ks_last_error() { return g_err.c_str(); }
 
-void* ks_mat_new() { return new cv::Mat(); }
-void* ks_mat_new_size(int rows, int cols, int type) { KS_TRY return new cv::Mat(rows, cols, type, cv::Scalar::all(0)); KS_CATCH(nullptr) }
-void ks_mat_free(void* m) { delete static_cast<cv::Mat*>(m); }
+// Live native Mat headers (every Mat the C# side holds: ks_mat_* allocate, ks_mat_free releases), and
+// query-SIFT concurrency (calls inside detectAndCompute at once, and the maximum seen): the simulator's
+// leak and pile-up probes.
+static std::atomic<long> g_live_mats{0}, g_live_max{0};
+static std::atomic<int> g_sift_active{0}, g_sift_max{0};
+static cv::Mat* track(cv::Mat* m) {
+    long n = ++g_live_mats, mx = g_live_max.load();
+    while (n > mx && !g_live_max.compare_exchange_weak(mx, n)) {}
+    return m;
+}
+long ks_live_mats() { return g_live_mats.load(); }
+long ks_live_mats_max() { return g_live_max.load(); }
+void ks_live_mats_reset_max() { g_live_max.store(g_live_mats.load()); }
+int ks_sift_max_concurrent() { return g_sift_max.load(); }
+void ks_sift_reset_max() { g_sift_max.store(g_sift_active.load()); }
+
+void* ks_mat_new() { return track(new cv::Mat()); }
+void* ks_mat_new_size(int rows, int cols, int type) { KS_TRY return track(new cv::Mat(rows, cols, type, cv::Scalar::all(0))); KS_CATCH(nullptr) }
+void ks_mat_free(void* m) { if (m) { --g_live_mats; delete static_cast<cv::Mat*>(m); } }
 int ks_mat_rows(void* m) { return static_cast<cv::Mat*>(m)->rows; }
 int ks_mat_cols(void* m) { return static_cast<cv::Mat*>(m)->cols; }
 int ks_mat_type(void* m) { return static_cast<cv::Mat*>(m)->type(); }
 long ks_mat_total_bytes(void* m) { auto* a = static_cast<cv::Mat*>(m); return (long)(a->total() * a->elemSize()); }
-void* ks_mat_clone(void* m) { KS_TRY return new cv::Mat(static_cast<cv::Mat*>(m)->clone()); KS_CATCH(nullptr) }
-void* ks_mat_roi(void* m, int x, int y, int w, int h) { KS_TRY return new cv::Mat(*static_cast<cv::Mat*>(m), cv::Rect(x, y, w, h)); KS_CATCH(nullptr) }
+void* ks_mat_clone(void* m) { KS_TRY return track(new cv::Mat(static_cast<cv::Mat*>(m)->clone())); KS_CATCH(nullptr) }
+void* ks_mat_roi(void* m, int x, int y, int w, int h) { KS_TRY return track(new cv::Mat(*static_cast<cv::Mat*>(m), cv::Rect(x, y, w, h))); KS_CATCH(nullptr) }
+int ks_mat_create(void* m, int rows, int cols, int type) { KS_TRY static_cast<cv::Mat*>(m)->create(rows, cols, type); return 0; KS_CATCH(-1) }
+int ks_mat_copy_to(void* src, void* dst) { KS_TRY static_cast<cv::Mat*>(src)->copyTo(*static_cast<cv::Mat*>(dst)); return 0; KS_CATCH(-1) }
+void* ks_mat_data(void* m) { return static_cast<cv::Mat*>(m)->data; }
+int ks_mat_continuous(void* m) { return static_cast<cv::Mat*>(m)->isContinuous() ? 1 : 0; }
+long ks_mat_elem_size(void* m) { return (long)static_cast<cv::Mat*>(m)->elemSize(); }
+int ks_flip(void* src, void* dst, int code) { KS_TRY cv::flip(*static_cast<cv::Mat*>(src), *static_cast<cv::Mat*>(dst), code); return 0; KS_CATCH(-1) }
+int ks_rotate(void* src, void* dst, int code) { KS_TRY cv::rotate(*static_cast<cv::Mat*>(src), *static_cast<cv::Mat*>(dst), code); return 0; KS_CATCH(-1) }
 
 // Copy `n` bytes starting at element (row, col) — continuous rows, as OpenCVForUnity's Mat.get/put do.
 static int copy_at(cv::Mat* a, int row, int col, unsigned char* out, const unsigned char* in, long n) {
@@ -61,15 +85,20 @@ void* ks_sift_create(int nfeatures, int layers, double contrast, double edge, do
     KS_TRY return new Sift{cv::SIFT::create(nfeatures, layers, contrast, edge, sigma)}; KS_CATCH(nullptr)
 }
 void ks_sift_free(void* s) { delete static_cast<Sift*>(s); }
-// Keypoints are written into `kp` as an N×7 CV_32F Mat: x, y, size, angle, response, octave, class_id
-// (the layout of OpenCVForUnity's MatOfKeyPoint).
+// Keypoints are written into `kp` as an N×1 CV_32FC(7) Mat: x, y, size, angle, response, octave, class_id
+// (the layout of OpenCVForUnity's MatOfKeyPoint: _depth CV_32F, _channels 7).
+struct Active {
+    Active() { int n = ++g_sift_active, mx = g_sift_max.load(); while (n > mx && !g_sift_max.compare_exchange_weak(mx, n)) {} }
+    ~Active() { --g_sift_active; }
+};
 int ks_sift_detect_and_compute(void* s, void* img, void* mask, void* kp, void* desc) {
     KS_TRY
+    Active active;
     std::vector<cv::KeyPoint> k;
     cv::Mat* m = static_cast<cv::Mat*>(mask);
     static_cast<Sift*>(s)->p->detectAndCompute(*static_cast<cv::Mat*>(img), m && !m->empty() ? *m : cv::noArray(), k,
                                                *static_cast<cv::Mat*>(desc));
-    cv::Mat out((int)k.size(), 7, CV_32F);
+    cv::Mat out((int)k.size(), 1, CV_32FC(7));
     for (size_t i = 0; i < k.size(); i++) {
         float* r = out.ptr<float>((int)i);
         r[0] = k[i].pt.x; r[1] = k[i].pt.y; r[2] = k[i].size; r[3] = k[i].angle; r[4] = k[i].response;
@@ -83,6 +112,24 @@ int ks_sift_detect_and_compute(void* s, void* img, void* mask, void* kp, void* d
 struct Matcher { cv::Ptr<cv::DescriptorMatcher> p; };
 void* ks_matcher_create(int type) { KS_TRY return new Matcher{cv::DescriptorMatcher::create((cv::DescriptorMatcher::MatcherType)type)}; KS_CATCH(nullptr) }
 void ks_matcher_free(void* m) { delete static_cast<Matcher*>(m); }
+// knnMatch as OpenCVForUnity returns it: one native Mat per query row (a MatOfDMatch, N×1 CV_32FC4:
+// queryIdx, trainIdx, imgIdx, distance), written into `out` (q.rows entries; the caller owns them).
+int ks_knn_match_mats(void* m, void* q, void* t, int k, void** out, int cap) {
+    KS_TRY
+    std::vector<std::vector<cv::DMatch>> res;
+    static_cast<Matcher*>(m)->p->knnMatch(*static_cast<cv::Mat*>(q), *static_cast<cv::Mat*>(t), res, k);
+    if ((int)res.size() > cap) { g_err = "knnMatch: more rows than the output holds"; return -1; }
+    for (size_t i = 0; i < res.size(); i++) {
+        cv::Mat* r = track(new cv::Mat((int)res[i].size(), 1, CV_32FC4));
+        for (size_t j = 0; j < res[i].size(); j++) {
+            float* p = r->ptr<float>((int)j);
+            p[0] = (float)res[i][j].queryIdx; p[1] = (float)res[i][j].trainIdx; p[2] = (float)res[i][j].imgIdx; p[3] = res[i][j].distance;
+        }
+        out[i] = r;
+    }
+    return (int)res.size();
+    KS_CATCH(-1)
+}
 // knnMatch; results as flat arrays: for query row i, `k` entries (count[i] of them valid).
 int ks_knn_match(void* m, void* q, void* t, int k, int* count, int* qidx, int* tidx, int* imgidx, float* dist) {
     KS_TRY

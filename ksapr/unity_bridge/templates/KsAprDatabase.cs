@@ -5,9 +5,15 @@
 // CRC32s (then the offsets' order); each image / feature block's CRC32 on its first read.  Verify()
 // checks everything at once.  Every problem is a KsAprFormatException (Kind: "structure", "checksum",
 // "version" or "identifier"); nothing else escapes.
+// Two ways in: Load(byte[]) (the whole file in memory) and Open(Stream, cacheBytes) — the device's: the
+// file stays on disk; the header, poses and blob index are read at load (names on first use), each
+// image / feature blob on demand from the seekable stream, through a least-recently-used cache of at
+// most cacheBytes.  ResidentBytes reports what the reader holds.
 // Field slots follow the declaration order in ksdb.fbs (checked against the schema by ksapr's tests).
 using System;
+using System.Collections.Generic;
 using System.Globalization;
+using System.IO;
 using System.Text;
 
 namespace KsApr
@@ -19,7 +25,7 @@ namespace KsApr
         public KsAprFormatException(string message) : this("structure", message) { }
     }
 
-    public sealed class KsAprDatabase
+    public sealed class KsAprDatabase : IDisposable
     {
         public const uint SupportedFormatVersion = 1;
         const int F_FORMAT = 0, F_HEADER = 1, F_HEADER_CRC = 2, F_POS = 3, F_ROT = 4, F_NAME_DATA = 5, F_NAME_OFF = 6,
@@ -29,8 +35,15 @@ namespace KsApr
             H_KPDT = 14, H_DDIM = 15, H_SCENE = 16, H_FRAME = 18, H_AXES = 19, H_POSES_CRC = 25, H_NAMES_CRC = 26,
             H_BLOB_CRC = 27;
 
-        readonly byte[] buf;
+        readonly byte[] buf;        // Load(byte[]): the whole file; Open(Stream): null
+        readonly Stream stream;     // Open(Stream): the file, read on demand
+        readonly long length;
         readonly int[] vs = new int[14], vn = new int[14];   // start and element count of each Database vector
+        // Open(Stream): blobs read on demand, least recently used dropped beyond cacheBytes.
+        readonly long cacheBytes;
+        readonly Dictionary<long, LinkedListNode<KeyValuePair<long, byte[]>>> cache = new Dictionary<long, LinkedListNode<KeyValuePair<long, byte[]>>>();
+        readonly LinkedList<KeyValuePair<long, byte[]>> lru = new LinkedList<KeyValuePair<long, byte[]>>();
+        long cached, headerBytes;
         readonly uint posesCrc, namesCrc, blobCrc;
         ulong[] imageOffsets;
         uint[] imageCrc, featureOffsets, featureCrc;
@@ -70,11 +83,12 @@ namespace KsApr
         // -- bounds-checked little-endian reads over a region [0, size) of buf starting at base ---------
         struct View
         {
-            public byte[] B; public int Base, Size;
-            public uint U32(int p) { Need(p, 4); int a = Base + p; return (uint)(B[a] | B[a + 1] << 8 | B[a + 2] << 16 | B[a + 3] << 24); }
+            public byte[] B; public int Base, Size; public KsAprDatabase Src;  // B, or the file through Src
+            byte At(int a) { return B != null ? B[a] : Src.Byte(a); }
+            public uint U32(int p) { Need(p, 4); int a = Base + p; return (uint)(At(a) | At(a + 1) << 8 | At(a + 2) << 16 | At(a + 3) << 24); }
             public int I32(int p) { return (int)U32(p); }
-            public ushort U16(int p) { Need(p, 2); int a = Base + p; return (ushort)(B[a] | B[a + 1] << 8); }
-            public byte U8(int p) { Need(p, 1); return B[Base + p]; }
+            public ushort U16(int p) { Need(p, 2); int a = Base + p; return (ushort)(At(a) | At(a + 1) << 8); }
+            public byte U8(int p) { Need(p, 1); return At(Base + p); }
             public float F32(int p) { return BitConverter.ToSingle(BitConverter.GetBytes(U32(p)), 0); }
             public void Need(long p, long n) { if (p < 0 || n < 0 || p + n > Size) throw Bad("offset " + p + " outside the data (" + Size + " bytes); truncated or corrupt"); }
         }
@@ -141,18 +155,94 @@ namespace KsApr
 
         public static KsAprDatabase Load(byte[] data)
         {
-            try { return new KsAprDatabase(data); }
+            try { return new KsAprDatabase(data, null, 0); }
             catch (KsAprFormatException) { throw; }
             catch (Exception e) { throw Bad("unreadable (" + e.GetType().Name + ": " + e.Message + ")"); }
         }
 
-        KsAprDatabase(byte[] data)
+        /// The device's reader: the .ksdb stays in ``stream`` (seekable, read-only; disposed with the
+        /// database); blobs are read on demand and at most ``cacheBytes`` of them kept.
+        public static KsAprDatabase Open(Stream stream, long cacheBytes = 8 << 20)
         {
-            if (data == null || data.Length < 16) throw Bad("too small to be a .ksdb");
-            buf = data;
-            if (data[4] != (byte)'K' || data[5] != (byte)'S' || data[6] != (byte)'D' || data[7] != (byte)'B')
+            if (stream == null || !stream.CanSeek || !stream.CanRead) throw new ArgumentException("Open needs a readable, seekable stream");
+            try { return new KsAprDatabase(null, stream, Math.Max(0, cacheBytes)); }
+            catch (Exception e)
+            {
+                stream.Dispose();
+                if (e is KsAprFormatException) throw;
+                throw Bad("unreadable (" + e.GetType().Name + ": " + e.Message + ")");
+            }
+        }
+
+        /// Bytes the reader holds: the whole file (Load), or header + poses + names + index + cached blobs (Open).
+        public long ResidentBytes
+        {
+            get
+            {
+                if (buf != null) return buf.Length;
+                long n = headerBytes + 4L * ((positions?.Length ?? 0) + (rotations?.Length ?? 0));
+                if (names != null) n += vn[F_NAME_DATA] + 4L * vn[F_NAME_OFF];
+                if (imageOffsets != null) n += 8L * imageOffsets.Length + 4L * imageCrc.Length + 2L * Count;
+                if (featureOffsets != null) n += 4L * (featureOffsets.Length + featureCrc.Length);
+                lock (cache) return n + cached;
+            }
+        }
+        /// ResidentBytes without the cached blobs: header + poses + names + index (the whole file for Load).
+        public long IndexBytes { get { long r = ResidentBytes; lock (cache) return buf != null ? r : r - cached; } }
+        /// The cache's bound (Open) — ResidentBytes never exceeds the index's bytes plus this.
+        public long CacheBound { get { return cacheBytes; } }
+
+        public void Dispose() { if (stream != null) lock (cache) { stream.Dispose(); cache.Clear(); lru.Clear(); cached = 0; } }
+
+        // -- the file's bytes: the array, or reads from the stream --------------------------------------
+        byte[] one = new byte[1];
+        byte Byte(long a) { lock (cache) { ReadInto(a, one, 0, 1); return one[0]; } }
+        void ReadInto(long pos, byte[] dst, int off, int n)
+        {
+            if (pos < 0 || n < 0 || pos + n > length) throw Bad("offset " + pos + " outside the data (" + length + " bytes); truncated or corrupt");
+            if (buf != null) { Buffer.BlockCopy(buf, (int)pos, dst, off, n); return; }
+            lock (cache)
+            {
+                stream.Seek(pos, SeekOrigin.Begin);
+                int done = 0;
+                while (done < n)
+                {
+                    int k = stream.Read(dst, off + done, n - done);
+                    if (k <= 0) throw Bad("the file ended early (truncated)");
+                    done += k;
+                }
+            }
+        }
+        byte[] Region(long pos, int n) { var o = new byte[n]; ReadInto(pos, o, 0, n); return o; }
+        /// A blob (kind 0 image, 1 keypoints, 2 descriptors of image i): from the cache, else read.
+        byte[] Blob(int kind, int i, long pos, int n)
+        {
+            if (buf != null) return Region(pos, n);
+            long key = (long)i * 4 + kind;
+            lock (cache)
+            {
+                if (cache.TryGetValue(key, out var node)) { lru.Remove(node); lru.AddFirst(node); return node.Value.Value; }
+                byte[] b = Region(pos, n);
+                if (n <= cacheBytes)
+                {
+                    while (cached + n > cacheBytes && lru.Count > 0) { var last = lru.Last; lru.RemoveLast(); cache.Remove(last.Value.Key); cached -= last.Value.Value.Length; }
+                    cache[key] = lru.AddFirst(new KeyValuePair<long, byte[]>(key, b));
+                    cached += n;
+                }
+                return b;
+            }
+        }
+
+        KsAprDatabase(byte[] data, Stream s, long cacheBytes)
+        {
+            buf = data; stream = s; this.cacheBytes = cacheBytes;
+            length = data != null ? data.Length : s.Length;
+            if (length < 16) throw Bad("too small to be a .ksdb");
+            if (length > int.MaxValue) throw Bad("larger than 2 GiB; not supported by this reader");
+            byte[] head = Region(0, 8);
+            if (head[4] != (byte)'K' || head[5] != (byte)'S' || head[6] != (byte)'D' || head[7] != (byte)'B')
                 throw new KsAprFormatException("identifier", ".ksdb: not a .ksdb file (bad identifier)");
-            var v = new View { B = data, Base = 0, Size = data.Length };
+            var v = new View { B = data, Src = this, Base = 0, Size = (int)length };
             int root = (int)v.U32(0);
             int[] f = Fields(v, root, 14, "Database");
             uint version = U32Field(v, f[F_FORMAT], 0);
@@ -160,8 +250,10 @@ namespace KsApr
                 throw new KsAprFormatException("version", ".ksdb: format version " + version + " is not supported (this reader reads " + SupportedFormatVersion + ")");
             Vector(v, f[F_HEADER], 1, out int hs, out int hn, "header");
             if (hn == 0) throw Bad("header is missing");
-            if (Crc32(data, hs, hn) != U32Field(v, f[F_HEADER_CRC], 0)) throw BadCrc("header");
-            var h = new View { B = data, Base = hs, Size = hn };
+            byte[] hb = Region(hs, hn);
+            headerBytes = hb.Length;
+            if (Crc32(hb, 0, hn) != U32Field(v, f[F_HEADER_CRC], 0)) throw BadCrc("header");
+            var h = new View { B = hb, Base = 0, Size = hn };
             int[] hf = Fields(h, (int)h.U32(0), 28, "Header");
             Count = (int)U32Field(h, hf[H_N], 0);
             if (Count < 0) throw Bad("implausible n_images");
@@ -201,6 +293,7 @@ namespace KsApr
             if (HasFeatures && (vn[F_FEAT_OFF] != n + 1 || vn[F_FEAT_CRC] != n)) throw Bad("feature index does not match n_images");
             imageChecked = new bool[Count];
             featureChecked = new bool[Count];
+            if (stream != null) { EnsurePoses(); EnsureBlobIndex(); }  // the device reader: at load
         }
 
         static uint CrcOf(byte[] b, int start, int count, uint crc) { return count == 0 ? crc : Crc32(b, start, count, crc); }
@@ -208,27 +301,30 @@ namespace KsApr
         void EnsurePoses()
         {
             if (positions != null) return;
-            uint c = CrcOf(buf, vs[F_POS], 4 * vn[F_POS], 0);
-            c = CrcOf(buf, vs[F_ROT], 4 * vn[F_ROT], c);
+            byte[] pb = Region(vs[F_POS], 4 * vn[F_POS]), rb = Region(vs[F_ROT], 4 * vn[F_ROT]);
+            uint c = CrcOf(pb, 0, pb.Length, 0);
+            c = CrcOf(rb, 0, rb.Length, c);
             if (c != posesCrc) throw BadCrc("poses");
-            rotations = Floats(vs[F_ROT], vn[F_ROT]);
-            positions = Floats(vs[F_POS], vn[F_POS]);
+            rotations = Floats(rb, vn[F_ROT]);
+            positions = Floats(pb, vn[F_POS]);
         }
 
         void EnsureNames()
         {
             if (names != null) return;
-            uint c = CrcOf(buf, vs[F_NAME_DATA], vn[F_NAME_DATA], 0);
-            c = CrcOf(buf, vs[F_NAME_OFF], 4 * vn[F_NAME_OFF], c);
+            byte[] nd = Region(vs[F_NAME_DATA], vn[F_NAME_DATA]), nob = Region(vs[F_NAME_OFF], 4 * vn[F_NAME_OFF]);
+            uint c = CrcOf(nd, 0, nd.Length, 0);
+            c = CrcOf(nob, 0, nob.Length, c);
             if (c != namesCrc) throw BadCrc("names");
-            uint[] no = UInts(vs[F_NAME_OFF], vn[F_NAME_OFF]);
+            uint[] no = UInts(nob, vn[F_NAME_OFF]);
             if (no.Length > 0 && (no[0] != 0 || no[Count] != vn[F_NAME_DATA])) throw Bad("name offsets are corrupt");
             var o = new string[Count];
             var utf8 = new UTF8Encoding(false, true);
             for (int i = 0; i < Count; i++)
             {
                 if (no[i] > no[i + 1]) throw Bad("name offsets are corrupt");
-                try { o[i] = utf8.GetString(buf, vs[F_NAME_DATA] + (int)no[i], (int)(no[i + 1] - no[i])); }
+                if (no[i + 1] > (uint)nd.Length) throw Bad("name offsets are corrupt");
+                try { o[i] = utf8.GetString(nd, (int)no[i], (int)(no[i + 1] - no[i])); }
                 catch (ArgumentException) { throw Bad("an image name is not valid UTF-8"); }
             }
             names = o;
@@ -237,31 +333,33 @@ namespace KsApr
         void EnsureBlobIndex()
         {
             if (blobIndexChecked) return;
-            uint c = CrcOf(buf, vs[F_IMG_OFF], 8 * vn[F_IMG_OFF], 0);
-            c = CrcOf(buf, vs[F_IMG_CRC], 4 * vn[F_IMG_CRC], c);
-            c = CrcOf(buf, vs[F_FEAT_OFF], 4 * vn[F_FEAT_OFF], c);
-            c = CrcOf(buf, vs[F_FEAT_CRC], 4 * vn[F_FEAT_CRC], c);
+            byte[] iob = Region(vs[F_IMG_OFF], 8 * vn[F_IMG_OFF]), icb = Region(vs[F_IMG_CRC], 4 * vn[F_IMG_CRC]);
+            byte[] fob = Region(vs[F_FEAT_OFF], 4 * vn[F_FEAT_OFF]), fcb = Region(vs[F_FEAT_CRC], 4 * vn[F_FEAT_CRC]);
+            uint c = CrcOf(iob, 0, iob.Length, 0);
+            c = CrcOf(icb, 0, icb.Length, c);
+            c = CrcOf(fob, 0, fob.Length, c);
+            c = CrcOf(fcb, 0, fcb.Length, c);
             if (c != blobCrc) throw BadCrc("blob index");
             var offs = new ulong[vn[F_IMG_OFF]];
             for (int i = 0; i < offs.Length; i++)
             {
-                int a = vs[F_IMG_OFF] + 8 * i;
-                offs[i] = (ulong)(uint)(buf[a] | buf[a + 1] << 8 | buf[a + 2] << 16 | buf[a + 3] << 24)
-                    | (ulong)(uint)(buf[a + 4] | buf[a + 5] << 8 | buf[a + 6] << 16 | buf[a + 7] << 24) << 32;
+                int a = 8 * i;
+                offs[i] = (ulong)(uint)(iob[a] | iob[a + 1] << 8 | iob[a + 2] << 16 | iob[a + 3] << 24)
+                    | (ulong)(uint)(iob[a + 4] | iob[a + 5] << 8 | iob[a + 6] << 16 | iob[a + 7] << 24) << 32;
                 if ((i == 0 && offs[0] != 0) || (i > 0 && offs[i] < offs[i - 1])) throw Bad("image offsets are corrupt");
             }
             if (offs.Length > 0 && offs[offs.Length - 1] != (ulong)vn[F_IMG]) throw Bad("image offsets do not end at the image data's end");
             imageOffsets = offs;
-            imageCrc = UInts(vs[F_IMG_CRC], vn[F_IMG_CRC]);
+            imageCrc = UInts(icb, vn[F_IMG_CRC]);
             if (HasFeatures)
             {
-                uint[] fo = UInts(vs[F_FEAT_OFF], vn[F_FEAT_OFF]);
+                uint[] fo = UInts(fob, vn[F_FEAT_OFF]);
                 for (int i = 0; i < fo.Length; i++)
                     if ((i == 0 && fo[0] != 0) || (i > 0 && fo[i] < fo[i - 1])) throw Bad("feature offsets are corrupt");
                 long k = fo.Length > 0 ? fo[fo.Length - 1] : 0;
                 if (vn[F_KP] != k * 2 * KeypointSize || vn[F_DESC] != k * DescriptorDim) throw Bad("feature blobs do not match offsets");
                 featureOffsets = fo;
-                featureCrc = UInts(vs[F_FEAT_CRC], vn[F_FEAT_CRC]);
+                featureCrc = UInts(fcb, vn[F_FEAT_CRC]);
             }
             blobIndexChecked = true;
         }
@@ -294,8 +392,8 @@ namespace KsApr
         // Stored as float32; report the short decimal that was packed (0.7, not 0.699999988) as Python does.
         static double Short(float f) { return double.Parse(f.ToString("G7", CultureInfo.InvariantCulture), CultureInfo.InvariantCulture); }
         int KeypointSize { get { return KeypointDtype == "float16" ? 2 : 4; } }
-        float[] Floats(int start, int n) { var a = new float[n]; Buffer.BlockCopy(buf, start, a, 0, 4 * n); return a; }
-        uint[] UInts(int start, int n) { var a = new uint[n]; Buffer.BlockCopy(buf, start, a, 0, 4 * n); return a; }
+        static float[] Floats(byte[] b, int n) { var a = new float[n]; Buffer.BlockCopy(b, 0, a, 0, 4 * n); return a; }
+        static uint[] UInts(byte[] b, int n) { var a = new uint[n]; Buffer.BlockCopy(b, 0, a, 0, 4 * n); return a; }
 
         void CheckIndex(int i) { if (i < 0 || i >= Count) throw new ArgumentOutOfRangeException("i", "image index " + i + " out of range"); }
 
@@ -307,14 +405,13 @@ namespace KsApr
             {
                 EnsureBlobIndex();
                 int a = vs[F_IMG] + (int)imageOffsets[i], n = (int)(imageOffsets[i + 1] - imageOffsets[i]);
+                byte[] b = Blob(0, i, a, n);
                 if (!imageChecked[i])
                 {
-                    if (Crc32(buf, a, n) != imageCrc[i]) throw BadCrc("image " + i);
+                    if (Crc32(b, 0, n) != imageCrc[i]) throw BadCrc("image " + i);
                     imageChecked[i] = true;
                 }
-                var o = new byte[n];
-                Buffer.BlockCopy(buf, a, o, 0, n);
-                return o;
+                return buf != null ? b : (byte[])b.Clone();
             });
         }
 
@@ -332,12 +429,15 @@ namespace KsApr
             CheckIndex(i);
             EnsureBlobIndex();
             if (featureChecked[i]) return;
-            int k0 = (int)featureOffsets[i], k = KeypointCount(i);
-            uint c = CrcOf(buf, vs[F_KP] + k0 * 2 * KeypointSize, k * 2 * KeypointSize, 0);
-            c = CrcOf(buf, vs[F_DESC] + k0 * DescriptorDim, k * DescriptorDim, c);
+            byte[] kb = KeypointBlob(i), db = DescriptorBlob(i);
+            uint c = CrcOf(kb, 0, kb.Length, 0);
+            c = CrcOf(db, 0, db.Length, c);
             if (c != featureCrc[i]) throw BadCrc("features of image " + i);
             featureChecked[i] = true;
         }
+
+        byte[] KeypointBlob(int i) { int k0 = (int)featureOffsets[i], k = KeypointCount(i); return Blob(1, i, vs[F_KP] + (long)k0 * 2 * KeypointSize, k * 2 * KeypointSize); }
+        byte[] DescriptorBlob(int i) { int k0 = (int)featureOffsets[i], k = KeypointCount(i); return Blob(2, i, vs[F_DESC] + (long)k0 * DescriptorDim, k * DescriptorDim); }
 
         /// Descriptors of image i: KeypointCount(i) rows of DescriptorDim uint8 values (CV_8U; convert to CV_32F for BFMatcher NORM_L2).
         public byte[] Descriptors(int i)
@@ -346,10 +446,7 @@ namespace KsApr
             return Guard(() =>
             {
                 CheckFeatures(i);
-                int k0 = (int)featureOffsets[i], k = KeypointCount(i);
-                var o = new byte[k * DescriptorDim];
-                Buffer.BlockCopy(buf, vs[F_DESC] + k0 * DescriptorDim, o, 0, o.Length);
-                return o;
+                return (byte[])DescriptorBlob(i).Clone();
             });
         }
 
@@ -360,14 +457,11 @@ namespace KsApr
             return Guard(() =>
             {
                 CheckFeatures(i);
-                int k0 = (int)featureOffsets[i], k = KeypointCount(i);
+                int k = KeypointCount(i);
+                byte[] b = KeypointBlob(i);
                 var o = new float[2 * k];
-                if (KeypointSize == 4) { Buffer.BlockCopy(buf, vs[F_KP] + k0 * 8, o, 0, 8 * k); return o; }
-                for (int j = 0; j < 2 * k; j++)
-                {
-                    int a = vs[F_KP] + (k0 * 2 + j) * 2;
-                    o[j] = HalfToFloat((ushort)(buf[a] | buf[a + 1] << 8));
-                }
+                if (KeypointSize == 4) { Buffer.BlockCopy(b, 0, o, 0, 8 * k); return o; }
+                for (int j = 0; j < 2 * k; j++) o[j] = HalfToFloat((ushort)(b[2 * j] | b[2 * j + 1] << 8));
                 return o;
             });
         }

@@ -1,39 +1,83 @@
 // ksapr — KS-APR localizer for Unity (bundle of scene "{{SCENE}}", ksapr {{KSAPR_VERSION}}).
 // The frame loop never blocks: TrySubmit(frame) returns at once (false while a frame is in flight, so
-// frames are dropped, never queued); the APR is scheduled on the GPU with Inference Engine / Sentis and
-// read back asynchronously; in "fast" mode the query SIFT runs on a worker thread meanwhile; when both
-// are done, retrieval + match + ratio + γ run on the worker thread and OnResult fires on the main thread
-// (from Update).  Parameters come from database.ksdb and manifest.json (KsAprConfig); the inspector
-// fields override them only when set (>= 0).  Non-keyframes are bridged by the AR session's tracking:
-// world_T_camera = world_T_keyframe · (session_T_keyframe)⁻¹ · session_T_camera.
+// frames are dropped, never queued); the APR is scheduled with Unity Inference Engine
+// (com.unity.ai.inference ≥ 2.2, namespace Unity.InferenceEngine) and read back asynchronously; in
+// "fast" mode the query SIFT runs on a worker thread meanwhile; when both are done, retrieval + match +
+// ratio + γ run on a worker thread and OnResult fires on the main thread (from Update).  Parameters come
+// from database.ksdb and manifest.json (KsAprConfig); the inspector fields override them only when set
+// (>= 0).  Non-keyframes are bridged by the AR session's tracking:
+// world_T_camera = world_T_session · session_T_camera, where world_T_session (the anchor) is computed
+// from a keyframe's verified pose and the AR camera's pose AT CAPTURE (recorded by TrySubmit), not when
+// the result arrives 45–115 ms later.
+//
+// Per-frame state: Idle → Scheduled (APR in flight) → Verifying (worker thread) → Delivered → Idle.
+// Every stage's exception (texture conversion, missing model, scheduling, readback, the verification
+// task) becomes a FrameResult with reason "error" (Error names the stage) delivered through OnResult by
+// the next Update; the component is then Idle and the next TrySubmit works.
+//
+// Speculation policy — "defer, never drop" (the Python reference, ksapr.runtime, bounds its speculation
+// the same way): at most ONE query SIFT is alive at any moment, counting abandoned ones, and the native
+// query SIFT instance is used by one task at a time.  A frame starts its query SIFT on a worker thread at
+// submission only if no earlier SIFT is still running; a frame with no candidate abandons its SIFT (it
+// finishes on its own; its pooled output is simply overwritten later).  A frame that could not speculate
+// computes its query SIFT after the APR, only if retrieval found a candidate, after waiting for the
+// abandoned SIFT to finish.  Decisions never change (the same SIFT on the same pixels either way).
+//
+// Memory: the frame, SIFT copy, sensor image, APR input tensor and arrays, feature image, keypoints and
+// descriptors are pooled (allocated once per frame size); knnMatch's per-row MatOfDMatch are disposed
+// every frame; stored descriptors are cached (bounded).  OnDestroy stops accepting frames, waits (at
+// most shutdownTimeoutMs) for the worker tasks, then disposes every native object; if a task is still
+// running at the deadline it leaks them with one Debug.LogError rather than free memory under it.
+//
+// Loading: StreamingAssets are plain files on desktop and iOS; on Android they are inside the APK, so
+// manifest.json is read with UnityWebRequest and database.ksdb extracted once to persistentDataPath
+// (checked against the manifest's SHA-256).  The database stays on disk: header, poses and index are
+// read at load, image / feature blobs on demand through a small bounded cache (dbCacheBytes).  Every
+// load failure is one Debug.LogError naming the file.
 //
 // Vendor documents each call follows:
 //  - Inference Engine 2.x manual, "Read output from a model asynchronously" (Schedule, PeekOutput,
 //    Tensor.ReadbackRequest, IsReadbackRequestDone, DownloadToArray) and "Get output from a model"
-//    (PeekOutput is owned by the worker: do not Dispose it; rescheduling overwrites it).
-//  - OpenCV for Unity 3.x class reference: UnityIntegration.OpenCVMatUtils.Texture2DToMat (the texture's
-//    rows arrive bottom-up unless flip is requested: we pass flipAfter = true so row 0 is the image top,
-//    as in the Python reference), CoreModule.Mat (a Mat is not shared between threads here: the worker
-//    thread gets its own clone of the frame), Features2dModule.SIFT, DescriptorMatcher.knnMatch.
+//    (PeekOutput is owned by the worker: do not Dispose it; rescheduling overwrites it); the input
+//    tensor is created once and refilled with Tensor<float>.Upload.
+//  - OpenCV for Unity 3.x class reference: OpenCVMatUtils.Texture2DToMat (3.0.0–3.0.2; 3.0.4:
+//    OpenCVMatUnityUtils) with its default flip (Unity's rows are bottom-up; the Mat's row 0 is the
+//    image top, as in the Python reference); Core.rotate; Features2dModule / FeaturesModule SIFT and
+//    DescriptorMatcher.knnMatch.
+//  - AR Foundation: XRCpuImage.ConversionParams(image, TextureFormat.RGBA32) and
+//    XRCpuImage.Convert(params, IntPtr, int) into the Mat's buffer (as the vendor's AR Foundation
+//    example), then a rotation from the sensor's landscape orientation to the one the APR was trained in
+//    (manifest "orientation").  The caller disposes the XRCpuImage right after TrySubmit returns.
 using System;
+using System.Collections;
+using System.Collections.Generic;
 using System.IO;
 using System.Threading.Tasks;
 using OpenCVForUnity.CoreModule;
-using OpenCVForUnity.UnityIntegration;
 using Unity.InferenceEngine;
 using UnityEngine;
 using UnityEngine.Events;
+using UnityEngine.Networking;
+using UnityEngine.XR.ARSubsystems;
+#if KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER
+using MatUtils = OpenCVForUnity.UnityIntegration.OpenCVMatUnityUtils;
+#else
+using MatUtils = OpenCVForUnity.UnityIntegration.OpenCVMatUtils;
+#endif
 
 namespace KsApr
 {
     [Serializable] public class ResultEvent : UnityEvent<FrameResult> { }
     [Serializable] public class PoseEvent : UnityEvent<Vector3, Quaternion, bool> { }
 
+    /// Where the frame in flight is.
+    public enum FrameState { Idle, Scheduled, Verifying, Delivered }
+
     public class KsAprLocalizer : MonoBehaviour
     {
         [Header("Bundle (StreamingAssets/KSAPR/{{SCENE}})")]
         public string sceneFolder = "KSAPR/{{SCENE}}";
-        public ModelAsset modelAsset;                 // model.onnx, imported by Inference Engine / Sentis
+        public ModelAsset modelAsset;                 // model.onnx, imported by Inference Engine
         public BackendType backend = BackendType.GPUCompute;
         public string mode = "fast";                  // "fast" (device path) or "paper" (the paper's sequential path)
         [Header("Overrides (< 0: the database's value)")]
@@ -42,6 +86,9 @@ namespace KsApr
         public float ratioOverride = -1f;
         [Header("AR session camera (ARFoundation); null = no bridging")]
         public Transform arCamera;
+        [Header("Resources")]
+        public int dbCacheBytes = 4 << 20;            // stored blobs kept in memory, at most
+        public int shutdownTimeoutMs = 2000;          // OnDestroy waits this long for worker tasks
         public ResultEvent OnResult = new ResultEvent();  // every processed frame, with reason and stage ms
         public PoseEvent OnPose = new PoseEvent();         // (position, rotation, isKeyframe) in Unity's frame
 
@@ -49,125 +96,366 @@ namespace KsApr
         KsAprPipeline pipeline;
         Worker worker;
         Matrix4x4 worldFromSession = Matrix4x4.identity;
-        bool anchored;
+        bool anchored, accepting;
+        string orientation = "landscape_left";
+
+        // Pools (allocated once per frame size).
+        Mat rgba, siftFrame, sensor;
+        float[] chw;
+        Tensor<float> input;
 
         // The frame in flight (at most one).
-        bool busy;
-        string inflightName;
-        Tensor<float> output;                 // PeekOutput: owned by the worker
-        Task<Mat> querySift;                  // fast mode: query descriptors, computed on a worker thread
-        Mat inflightFrame;                    // the worker thread's own copy of the frame
-        Task<FrameResult> verifying;
+        FrameResult current, ready;
         System.Diagnostics.Stopwatch clock;
-        FrameResult pending;
+        Tensor<float> output;                 // PeekOutput: owned by the worker
+        Matrix4x4 captureSessionFromCamera;
+        bool captured;
+        Task<FrameResult> verifying;
+        // The single query-SIFT slot: the one query SIFT alive (this frame's, or one an earlier frame abandoned).
+        Task<Mat> sift;
+        bool speculating;                     // sift belongs to the frame in flight
+        double siftPre, siftMs;               // written by the SIFT task, read after it completed
 
-        public bool Busy { get { return busy; } }
+        public FrameState State { get; private set; }
+        public bool Busy { get { return State != FrameState.Idle; } }
+        /// Loaded and accepting frames.
+        public bool Ready { get { return pipeline != null && accepting; } }
+        public bool Anchored { get { return anchored; } }
+        public Matrix4x4 WorldFromSession { get { return worldFromSession; } }
+        /// The orientation the APR was trained in (manifest "orientation").
+        public string Orientation { get { return orientation; } }
+        /// Worker tasks not finished (the verification, the query SIFT).
+        public int PendingTasks { get { return (verifying != null && !verifying.IsCompleted ? 1 : 0) + (sift != null && !sift.IsCompleted ? 1 : 0); } }
+        public KsAprDatabase Database { get { return db; } }
+        /// Frames whose query SIFT started at submission / was deferred behind an abandoned one (fast mode).
+        public int Speculated { get; private set; }
+        public int Deferred { get; private set; }
 
-        void Start()
+        IEnumerator Start()
         {
+            accepting = false;
             string dir = Path.Combine(Application.streamingAssetsPath, sceneFolder);
-            // On Android StreamingAssets live inside the APK: read them with UnityWebRequest instead.
+            bool inArchive = dir.Contains("://");  // Android: jar:file://…apk!/assets/…
+            string mpath = Path.Combine(dir, "manifest.json"), dpath = Path.Combine(dir, "database.ksdb");
+            string manifestText = null;
+            if (inArchive)
+            {
+                using (var req = UnityWebRequest.Get(mpath))
+                {
+                    yield return req.SendWebRequest();
+                    if (req.result != UnityWebRequest.Result.Success) { LoadError(mpath, req.error); yield break; }
+                    manifestText = req.downloadHandler.text;
+                }
+            }
+            else
+            {
+                try { manifestText = File.ReadAllText(mpath); }
+                catch (Exception e) { LoadError(mpath, e.GetType().Name + ": " + e.Message); yield break; }
+            }
+            string digest; long size;
+            try { ManifestDatabase(manifestText, out digest, out size, out orientation); }
+            catch (Exception e) { LoadError(mpath, "unusable manifest (" + e.Message + ")"); yield break; }
+            string local = dpath;
+            if (inArchive)
+            {
+                // Extracted once, named by its digest, and checked against the manifest before first use.
+                local = Path.Combine(Application.persistentDataPath, "KSAPR", Path.GetFileName(sceneFolder), "database-" + digest.Substring(0, 16) + ".ksdb");
+                bool have = false;
+                try { have = File.Exists(local + ".ok") && File.Exists(local) && new FileInfo(local).Length == size; }
+                catch (Exception) { have = false; }
+                if (!have)
+                {
+                    string part = local + ".part";
+                    using (var req = UnityWebRequest.Get(dpath))
+                    {
+                        req.downloadHandler = new DownloadHandlerFile(part);
+                        yield return req.SendWebRequest();
+                        if (req.result != UnityWebRequest.Result.Success) { LoadError(dpath, req.error); yield break; }
+                    }
+                    try
+                    {
+                        string got = Sha256(part);
+                        if (got != digest) throw new IOException("extracted copy has SHA-256 " + got + ", the manifest says " + digest);
+                        if (File.Exists(local)) File.Delete(local);
+                        File.Move(part, local);
+                        File.WriteAllText(local + ".ok", digest);
+                    }
+                    catch (Exception e) { LoadError(dpath, e.Message); yield break; }
+                }
+            }
             try
             {
-                db = KsAprDatabase.Load(File.ReadAllBytes(Path.Combine(dir, "database.ksdb")));
-                var cfg = KsAprConfig.FromBundle(db, File.ReadAllText(Path.Combine(dir, "manifest.json")));
+                var stream = new FileStream(local, FileMode.Open, FileAccess.Read, FileShare.Read, 4096, FileOptions.RandomAccess);
+                db = KsAprDatabase.Open(stream, dbCacheBytes);
+                var cfg = KsAprConfig.FromBundle(db, manifestText);
                 if (dThOverride >= 0) cfg.DTh = dThOverride;
                 if (gammaOverride >= 0) cfg.Gamma = gammaOverride;
                 if (ratioOverride >= 0) cfg.Ratio = ratioOverride;
                 pipeline = new KsAprPipeline(db, cfg, mode);
+                chw = new float[3 * cfg.InputH * cfg.InputW];
+                input = new Tensor<float>(new TensorShape(1, 3, cfg.InputH, cfg.InputW));
             }
-            catch (KsAprFormatException e) { Debug.LogError("KS-APR: the database is unusable — " + e.Message); enabled = false; return; }
-            worker = new Worker(ModelLoader.Load(modelAsset), backend);
+            catch (KsAprFormatException e) { LoadError(local, "the database is unusable — " + e.Message); DisposeAll(); yield break; }
+            catch (Exception e) { LoadError(local, e.GetType().Name + ": " + e.Message); DisposeAll(); yield break; }
+            if (modelAsset == null) Debug.LogError("KS-APR: modelAsset is not set: import " + Path.Combine(sceneFolder, "model.onnx") + " into Assets/ and assign it (frames are reported as 'error' until then)");
+            else
+            {
+                try { worker = new Worker(ModelLoader.Load(modelAsset), backend); }
+                catch (Exception e) { Debug.LogError("KS-APR: cannot load the model " + modelAsset.name + ": " + e.Message); }
+            }
+            accepting = true;
         }
 
-        void OnDestroy()
+        void LoadError(string file, string why) { Debug.LogError("KS-APR: cannot load " + file + ": " + why); enabled = false; }
+
+        static void ManifestDatabase(string manifestText, out string digest, out long size, out string orientation)
         {
-            worker?.Dispose();
-            pipeline?.Dispose();
+            var man = KsAprJson.Obj(KsAprJson.Parse(manifestText), "manifest.json");
+            var files = KsAprJson.Obj(man["files"], "manifest files");
+            digest = null; size = -1;
+            foreach (var kv in files)
+                if (kv.Key.EndsWith("/database.ksdb"))
+                {
+                    var f = KsAprJson.Obj(kv.Value, "manifest files entry");
+                    digest = (string)f["sha256"]; size = (long)(double)f["bytes"];
+                }
+            if (digest == null) throw new FormatException("no database.ksdb in 'files'");
+            orientation = man.ContainsKey("orientation") ? (string)man["orientation"] : "landscape_left";
+            RotateCode(orientation);
         }
 
-        /// Submit a camera frame (RGBA texture).  Never blocks; false if a frame is still in flight (dropped).
+        /// Core.rotate code from the sensor's landscape image to the APR's orientation (-1: none).
+        public static int RotateCode(string orientation)
+        {
+            switch (orientation)
+            {
+                case "landscape_left": return -1;
+                case "portrait": return Core.ROTATE_90_CLOCKWISE;
+                case "landscape_right": return Core.ROTATE_180;
+                case "portrait_upside_down": return Core.ROTATE_90_COUNTERCLOCKWISE;
+                default: throw new FormatException("unknown orientation " + orientation);
+            }
+        }
+
+        static string Sha256(string path)
+        {
+            using (var h = System.Security.Cryptography.SHA256.Create())
+            using (var f = File.OpenRead(path))
+                return BitConverter.ToString(h.ComputeHash(f)).Replace("-", "").ToLowerInvariant();
+        }
+
+        /// Submit a camera frame (readable RGBA32 texture, upright as the APR was trained).  Never blocks;
+        /// false if a frame is still in flight (dropped) or the component is not ready.
         public bool TrySubmit(Texture2D frame, string name = "")
         {
-            if (busy || pipeline == null) return false;
-            busy = true;
-            inflightName = name;
-            clock = System.Diagnostics.Stopwatch.StartNew();
-            pending = new FrameResult { Name = name };
-            var rgba = new Mat(frame.height, frame.width, CvType.CV_8UC4);
-            OpenCVMatUtils.Texture2DToMat(frame, rgba, true);
-            var w = System.Diagnostics.Stopwatch.StartNew();
-            float[] chw = pipeline.AprInput(rgba, true);
-            pending.Ms["apr_preprocess"] = KsAprPipeline.Ms(w);
-            using (var input = new Tensor<float>(new TensorShape(1, 3, pipeline.Cfg.InputH, pipeline.Cfg.InputW), chw))
-                worker.Schedule(input);
-            output = worker.PeekOutput(pipeline.Cfg.OutputName) as Tensor<float>;
-            output.ReadbackRequest();                       // asynchronous GPU → CPU copy
-            inflightFrame = rgba;
-            if (mode == "fast")
+            if (!Begin(name)) return false;
+            try
             {
-                Mat own = rgba.clone();                     // the worker thread's own Mat
-                querySift = Task.Run(() =>
-                {
-                    var fw = System.Diagnostics.Stopwatch.StartNew();
-                    using (Mat fi = pipeline.FeatureImage(own, true))
-                    {
-                        double pre = KsAprPipeline.Ms(fw);
-                        fw.Restart();
-                        Mat d = pipeline.QueryDescriptors(fi);
-                        lock (pending) { pending.Ms["feature_preprocess"] = pre; pending.Ms["query_features"] = KsAprPipeline.Ms(fw); }
-                        own.Dispose();
-                        return d;
-                    }
-                });
+                if (frame == null) throw new ArgumentNullException("frame");
+                EnsureMat(ref rgba, frame.height, frame.width);
+                MatUtils.Texture2DToMat(frame, rgba);  // flip = true: row 0 is the image top
             }
+            catch (Exception e) { return Failed("texture", e); }
+            return Launch();
+        }
+
+        /// Submit an AR Foundation camera image (sensor orientation); it is converted to RGBA32 and rotated to
+        /// the orientation the APR was trained in.  Dispose the image after this returns.
+        public bool TrySubmit(XRCpuImage image, string name = "")
+        {
+            if (!Begin(name)) return false;
+            try
+            {
+                var conv = new XRCpuImage.ConversionParams(image, TextureFormat.RGBA32, XRCpuImage.Transformation.None);
+                int code = RotateCode(orientation);
+                bool swap = code == Core.ROTATE_90_CLOCKWISE || code == Core.ROTATE_90_COUNTERCLOCKWISE;
+                if (code >= 0) EnsureMat(ref sensor, image.height, image.width);
+                EnsureMat(ref rgba, swap ? image.width : image.height, swap ? image.height : image.width);
+                Mat dst = code < 0 ? rgba : sensor;
+                image.Convert(conv, (IntPtr)dst.dataAddr(), (int)(dst.total() * dst.elemSize()));
+                if (code >= 0) Core.rotate(sensor, rgba, code);
+            }
+            catch (Exception e) { return Failed("camera_image", e); }
+            return Launch();
+        }
+
+        bool Begin(string name)
+        {
+            if (!accepting || pipeline == null || State != FrameState.Idle) return false;
+            clock = System.Diagnostics.Stopwatch.StartNew();
+            current = new FrameResult { Name = name };
+            captured = arCamera != null;
+            if (captured) captureSessionFromCamera = arCamera.localToWorldMatrix;  // the pose AT CAPTURE
+            speculating = false;
+            return true;
+        }
+
+        static void EnsureMat(ref Mat m, int rows, int cols)
+        {
+            if (m != null && m.rows() == rows && m.cols() == cols) return;
+            if (m != null) m.Dispose();
+            m = new Mat(rows, cols, CvType.CV_8UC4);
+        }
+
+        bool Launch()
+        {
+            try
+            {
+                if (worker == null)
+                {
+                    if (modelAsset == null) throw new InvalidOperationException("no model: modelAsset is not set");
+                    worker = new Worker(ModelLoader.Load(modelAsset), backend);
+                }
+                var w = System.Diagnostics.Stopwatch.StartNew();
+                pipeline.AprInput(rgba, true, chw);
+                current.Ms["apr_preprocess"] = KsAprPipeline.Ms(w);
+                input.Upload(chw);
+                worker.Schedule(input);
+                output = worker.PeekOutput(pipeline.Cfg.OutputName) as Tensor<float>;
+                if (output == null) throw new InvalidOperationException("the model has no float output " + pipeline.Cfg.OutputName);
+                output.ReadbackRequest();                    // asynchronous GPU → CPU copy
+            }
+            catch (Exception e) { return Failed("apr", e); }
+            if (mode == "fast") Speculate();
+            State = FrameState.Scheduled;
+            return true;
+        }
+
+        /// Start this frame's query SIFT unless an earlier one is still running (defer, never drop).
+        void Speculate()
+        {
+            if (sift != null && !sift.IsCompleted) { Deferred++; return; }  // computed after the APR, if needed
+            EnsureMat(ref siftFrame, rgba.rows(), rgba.cols());
+            rgba.copyTo(siftFrame);                             // the SIFT task's own pixels
+            var p = pipeline; var f = siftFrame;
+            sift = Task.Run(() => { double a, b; Mat d = p.QueryFeaturesPooled(f, true, out a, out b); siftPre = a; siftMs = b; return d; });
+            speculating = true;
+            Speculated++;
+        }
+
+        bool Failed(string stage, Exception e)
+        {
+            current.Keyframe = false;
+            current.Reason = "error";
+            current.Error = stage + ": " + e.GetType().Name + ": " + e.Message;
+            ready = current;
+            State = FrameState.Delivered;  // delivered by the next Update; then Idle
             return true;
         }
 
         void Update()
         {
-            if (!busy) return;
-            if (verifying == null)
+            if (State == FrameState.Idle) return;
+            try
             {
-                if (!output.IsReadbackRequestDone()) return;  // poll, never wait
-                float[] o = output.DownloadToArray();         // ready: does not block now
-                lock (pending) pending.Ms["apr"] = KsAprPipeline.Ms(clock) - pending.Ms["apr_preprocess"];
-                double[] pose = { o[0], o[1], o[2], o[3], o[4], o[5], o[6] };
-                Mat frame = inflightFrame;
-                Task<Mat> q = querySift;
-                verifying = Task.Run(() =>
+                if (State == FrameState.Scheduled)
                 {
-                    Func<Mat> desc = q != null ? () => q.Result : (Func<Mat>)null;  // fast: the SIFT thread's (already running)
-                    return pipeline.Verify(inflightName, pose, () => pipeline.FeatureImage(frame, true), desc, pending);
-                });
-                return;
+                    if (!output.IsReadbackRequestDone()) return;  // poll, never wait
+                    float[] o = output.DownloadToArray();         // ready: does not block now
+                    current.Ms["apr"] = KsAprPipeline.Ms(clock) - current.Ms["apr_preprocess"];
+                    if (o.Length < 7) throw new InvalidOperationException("the model output has " + o.Length + " values, a pose needs 7");
+                    double[] pose = { o[0], o[1], o[2], o[3], o[4], o[5], o[6] };
+                    Task<Mat> mine = speculating ? sift : null, prior = speculating ? null : sift;
+                    FrameResult r = current; KsAprPipeline p = pipeline; Mat frame = rgba;
+                    verifying = Task.Run(() => VerifyTask(p, r, pose, mine, prior, frame));
+                    State = FrameState.Verifying;
+                    return;
+                }
+                if (State == FrameState.Verifying)
+                {
+                    if (!verifying.IsCompleted) return;
+                    var v = verifying;
+                    verifying = null;
+                    if (v.IsFaulted) Failed("verify", v.Exception.InnerException ?? v.Exception);
+                    else { ready = v.Result; State = FrameState.Delivered; }
+                }
             }
-            if (!verifying.IsCompleted) return;
-            FrameResult r = verifying.Result;
-            r.Ms["total"] = KsAprPipeline.Ms(clock);
-            inflightFrame.Dispose();
-            verifying = null; querySift = null; busy = false;
-            Deliver(r);
+            catch (Exception e) { Failed(State == FrameState.Scheduled ? "readback" : "verify", e); }
+            if (State == FrameState.Delivered)
+            {
+                FrameResult r = ready;
+                ready = null; current = null; output = null;
+                State = FrameState.Idle;
+                r.Ms["total"] = KsAprPipeline.Ms(clock);
+                Deliver(r);
+            }
+        }
+
+        FrameResult VerifyTask(KsAprPipeline p, FrameResult r, double[] pose, Task<Mat> mine, Task<Mat> prior, Mat frame)
+        {
+            Func<Mat> query = () =>
+            {
+                var w = System.Diagnostics.Stopwatch.StartNew();
+                if (mine != null)
+                {
+                    Mat d = mine.Result;  // this frame's speculative SIFT (rethrows its failure)
+                    lock (r) { r.Ms["query_wait"] = KsAprPipeline.Ms(w); r.Ms["feature_preprocess"] = siftPre; r.Ms["query_features"] = siftMs; }
+                    return d;
+                }
+                if (prior != null)  // an abandoned SIFT still owns the slot: wait for it (it always finishes)
+                {
+                    try { prior.Wait(); } catch (AggregateException) { }
+                    lock (r) r.Ms["sift_slot_wait"] = KsAprPipeline.Ms(w);
+                }
+                double a, b;
+                Mat q = p.QueryFeaturesPooled(frame, true, out a, out b);
+                lock (r) { r.Ms["feature_preprocess"] = a; r.Ms["query_features"] = b; }
+                return q;
+            };
+            return p.VerifyCore(r.Name, pose, query, false, r);
         }
 
         void Deliver(FrameResult r)
         {
-            OnResult.Invoke(r);
-            if (r.Keyframe)
+            try
             {
-                PoseConversion.DatasetToUnity(r.T, r.Q, db.CameraAxes, out Vector3 p, out Quaternion q);
-                if (arCamera != null)
+                OnResult.Invoke(r);
+                if (r.Keyframe)
                 {
-                    worldFromSession = Matrix4x4.TRS(p, q, Vector3.one) * arCamera.localToWorldMatrix.inverse;
-                    anchored = true;
+                    PoseConversion.DatasetToUnity(r.T, r.Q, db.CameraAxes, out Vector3 p, out Quaternion q);
+                    if (captured)
+                    {
+                        worldFromSession = Matrix4x4.TRS(p, q, Vector3.one) * captureSessionFromCamera.inverse;
+                        anchored = true;
+                    }
+                    OnPose.Invoke(p, q, true);
                 }
-                OnPose.Invoke(p, q, true);
+                else if (anchored && arCamera != null)
+                {
+                    Matrix4x4 m = worldFromSession * arCamera.localToWorldMatrix;
+                    OnPose.Invoke(m.GetColumn(3), m.rotation, false);
+                }
             }
-            else if (anchored && arCamera != null)
+            catch (Exception e) { Debug.LogException(e); }  // a listener's exception never stops the localizer
+        }
+
+        void OnDestroy()
+        {
+            accepting = false;
+            var tasks = new List<Task>();
+            if (verifying != null) tasks.Add(verifying);
+            if (sift != null) tasks.Add(sift);
+            bool done;
+            try { done = tasks.Count == 0 || Task.WaitAll(tasks.ToArray(), shutdownTimeoutMs); }
+            catch (AggregateException) { done = tasks.TrueForAll(t => t.IsCompleted); }
+            if (!done)
             {
-                Matrix4x4 m = worldFromSession * arCamera.localToWorldMatrix;
-                OnPose.Invoke(m.GetColumn(3), m.rotation, false);
+                Debug.LogError("KS-APR: worker tasks still running " + shutdownTimeoutMs + " ms after OnDestroy; their native objects are left undisposed");
+                return;
             }
+            DisposeAll();
+        }
+
+        void DisposeAll()
+        {
+            verifying = null; sift = null; output = null; current = null; ready = null;
+            State = FrameState.Idle;
+            if (worker != null) { worker.Dispose(); worker = null; }   // owns PeekOutput's tensor
+            if (input != null) { input.Dispose(); input = null; }
+            foreach (var m in new[] { rgba, siftFrame, sensor }) if (m != null) m.Dispose();
+            rgba = siftFrame = sensor = null;
+            if (pipeline != null) { pipeline.Dispose(); pipeline = null; }
+            if (db != null) { db.Dispose(); db = null; }
         }
     }
 }

@@ -1,5 +1,7 @@
 // ksapr — the KS-APR pipeline of the Python reference (ksapr.runtime.selector), rule for rule, on
-// OpenCV for Unity 3.x; Unity-free, so the very same file runs under mono in ksapr's simulator.
+// OpenCV for Unity 3.0.0–3.0.2 (OpenCV 4, Features2dModule) and 3.0.4 (OpenCV 5, FeaturesModule: define
+// KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER, which the package's .asmdef sets from the installed version);
+// Unity-free, so the very same file runs under mono in ksapr's simulator.
 // Every parameter comes from the bundle: d_th / gamma / ratio, the feature resize / crop and the SIFT
 // parameters from database.ksdb, the model's input size, resize rule and colour order from
 // manifest.json.  Stages and reason strings are the Python runtime's.
@@ -8,7 +10,11 @@ using System.Collections.Generic;
 using System.Diagnostics;
 using System.Globalization;
 using OpenCVForUnity.CoreModule;
+#if KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER
+using OpenCVForUnity.FeaturesModule;
+#else
 using OpenCVForUnity.Features2dModule;
+#endif
 using OpenCVForUnity.ImgcodecsModule;
 using OpenCVForUnity.ImgprocModule;
 
@@ -120,7 +126,8 @@ namespace KsApr
     }
 
     /// One frame's outcome, as ksapr.runtime.FrameResult: reason is keyframe | no_candidate |
-    /// few_matches | invalid_pose | bad_image | bad_database; Ms holds per-stage milliseconds.
+    /// few_matches | invalid_pose | bad_image | bad_database | error (a stage of KsAprLocalizer threw:
+    /// the texture, the model, the readback; Error names the stage); Ms holds per-stage milliseconds.
     public sealed class FrameResult
     {
         public string Name, Reason = "no_candidate", Error; public bool Keyframe; public int Matches = -1, DbIndex = -1;
@@ -132,12 +139,24 @@ namespace KsApr
     /// depend on the pose; see KsAprLocalizer), the stored descriptors come from the .ksdb, no second SIFT.
     /// Thread safety: OpenCV for Unity Mats are not shared between threads here; the query SIFT uses its
     /// own SIFT instance (QuerySift), the stored side another, so one frame's two branches never share one.
+    /// Pooled buffers (no per-frame native allocation in steady state): the APR input's Mats and arrays
+    /// (AprInput(color, isRgb, chw): one caller at a time — KsAprLocalizer's main thread) and the query
+    /// side's feature image, keypoints and descriptors (QueryFeaturesPooled: one caller at a time — the
+    /// localizer's single query-SIFT slot, see KsAprLocalizer's speculation policy).
     public sealed class KsAprPipeline : IDisposable
     {
         public readonly KsAprDatabase Db; public readonly KsAprConfig Cfg; public readonly string Mode;
         readonly SIFT querySift, dbSift;
         readonly DescriptorMatcher matcher;
         readonly Dictionary<int, Mat> dbDescCache = new Dictionary<int, Mat>();
+        const int DbDescCacheMax = 8;  // stored descriptor Mats kept (fast mode), at most
+        // Pools: APR input (main thread), query features (the SIFT slot), matcher output, masks.
+        readonly Mat aC3 = new Mat(), aImg = new Mat(), aScaled = new Mat();
+        byte[] aPx = new byte[0];
+        readonly Mat qGray = new Mat(), qSmall = new Mat(), qCrop = new Mat(), qDesc = new Mat(), qMask = new Mat(), dbMask = new Mat();
+        readonly MatOfKeyPoint qKp = new MatOfKeyPoint();
+        readonly List<MatOfDMatch> knn = new List<MatOfDMatch>();
+        bool disposed;
 
         public KsAprPipeline(KsAprDatabase db, KsAprConfig cfg, string mode)
         {
@@ -156,39 +175,44 @@ namespace KsApr
         /// ShortSide (each side at least the crop), INTER_AREA when shrinking, crop offsets rounded half to even.
         public float[] AprInput(Mat color, bool isRgb)
         {
+            var chw = new float[3 * Cfg.InputH * Cfg.InputW];
+            AprInput(color, isRgb, chw);
+            return chw;
+        }
+
+        /// AprInput into the caller's array (3·H·W floats), with the pipeline's pooled Mats: the same
+        /// operations in the same order as the allocating overload, so the same values.
+        public void AprInput(Mat color, bool isRgb, float[] chw)
+        {
+            int th = Cfg.InputH, tw = Cfg.InputW;
+            if (chw == null || chw.Length != 3 * th * tw) throw new ArgumentException("chw must hold 3·" + th + "·" + tw + " floats");
             if (color.channels() != 3)  // gray → 3 channels, 4 channels → drop alpha (as PreprocessRule.apply)
             {
-                var c3 = new Mat();
-                Imgproc.cvtColor(color, c3, color.channels() == 1 ? Imgproc.COLOR_GRAY2BGR : (isRgb ? Imgproc.COLOR_RGBA2RGB : Imgproc.COLOR_BGRA2BGR));
-                try { return AprInput(c3, isRgb); } finally { c3.Dispose(); }
+                Imgproc.cvtColor(color, aC3, color.channels() == 1 ? Imgproc.COLOR_GRAY2BGR : (isRgb ? Imgproc.COLOR_RGBA2RGB : Imgproc.COLOR_BGRA2BGR));
+                color = aC3;
             }
-            int h = color.rows(), w = color.cols(), th = Cfg.InputH, tw = Cfg.InputW;
-            var img = new Mat();
+            int h = color.rows(), w = color.cols();
             if (Cfg.Rule == "resize")
             {
                 int interp = (tw < w && th < h) ? Imgproc.INTER_AREA : Imgproc.INTER_LINEAR;
-                Imgproc.resize(color, img, new Size(tw, th), 0, 0, interp);
+                Imgproc.resize(color, aImg, new Size(tw, th), 0, 0, interp);
             }
             else
             {
                 double s = (double)Cfg.ShortSide / Math.Min(h, w);
                 int nw = Math.Max(tw, (int)Math.Round(w * s, MidpointRounding.ToEven)), nh = Math.Max(th, (int)Math.Round(h * s, MidpointRounding.ToEven));
-                var scaled = new Mat();
-                Imgproc.resize(color, scaled, new Size(nw, nh), 0, 0, s < 1 ? Imgproc.INTER_AREA : Imgproc.INTER_LINEAR);
+                Imgproc.resize(color, aScaled, new Size(nw, nh), 0, 0, s < 1 ? Imgproc.INTER_AREA : Imgproc.INTER_LINEAR);
                 int y0 = (int)Math.Round((nh - th) / 2.0, MidpointRounding.ToEven), x0 = (int)Math.Round((nw - tw) / 2.0, MidpointRounding.ToEven);
-                using (var roi = new Mat(scaled, new Rect(x0, y0, tw, th))) img = roi.clone();
-                scaled.Dispose();
+                using (var roi = new Mat(aScaled, new Rect(x0, y0, tw, th))) roi.copyTo(aImg);
             }
-            var px = new byte[th * tw * 3];
-            img.get(0, 0, px);
-            img.Dispose();
+            if (aPx.Length != th * tw * 3) aPx = new byte[th * tw * 3];
+            var px = aPx;
+            aImg.get(0, 0, px);
             bool swap = isRgb != (Cfg.ColorOrder == "RGB");  // the frame's order vs the model's
-            var chw = new float[3 * th * tw];
             int plane = th * tw;
             for (int i = 0; i < plane; i++)
                 for (int c = 0; c < 3; c++)
                     chw[c * plane + i] = px[3 * i + (swap ? 2 - c : c)] * (1f / 255f);
-            return chw;
         }
 
         /// The feature image, as ksapr.runtime.features.preprocess: gray, resize FeatResize² (INTER_AREA),
@@ -211,14 +235,41 @@ namespace KsApr
         public Mat QueryDescriptors(Mat featureImage)
         {
             var kp = new MatOfKeyPoint(); var d = new Mat();
-            querySift.detectAndCompute(featureImage, new Mat(), kp, d);
-            kp.Dispose();
+            try { querySift.detectAndCompute(featureImage, qMask, kp, d); }
+            catch { d.Dispose(); throw; }
+            finally { kp.Dispose(); }
             return d;
         }
 
-        /// The retrieved image's descriptors: paper — SIFT on the decoded stored image; fast — the .ksdb's.
-        public Mat DbDescriptors(int j)
+        /// The query side with pooled buffers: FeatureImage + QueryDescriptors of a colour frame, the same
+        /// operations.  The returned Mat belongs to the pipeline (do not dispose it) and is valid until the
+        /// next call.  One caller at a time (KsAprLocalizer's single query-SIFT slot).
+        public Mat QueryFeaturesPooled(Mat color, bool isRgb, out double preprocessMs, out double siftMs)
         {
+            var w = Stopwatch.StartNew();
+            int code = color.channels() == 1 ? -1 : color.channels() == 4 ? (isRgb ? Imgproc.COLOR_RGBA2GRAY : Imgproc.COLOR_BGRA2GRAY)
+                : (isRgb ? Imgproc.COLOR_RGB2GRAY : Imgproc.COLOR_BGR2GRAY);
+            if (code < 0) color.copyTo(qGray); else Imgproc.cvtColor(color, qGray, code);
+            Imgproc.resize(qGray, qSmall, new Size(Cfg.FeatResize, Cfg.FeatResize), 0, 0, Imgproc.INTER_AREA);
+            int o = (Cfg.FeatResize - Cfg.FeatCrop) / 2;
+            using (var roi = new Mat(qSmall, new Rect(o, o, Cfg.FeatCrop, Cfg.FeatCrop))) roi.copyTo(qCrop);
+            preprocessMs = Ms(w);
+            w.Restart();
+            querySift.detectAndCompute(qCrop, qMask, qKp, qDesc);
+            siftMs = Ms(w);
+            return qDesc;
+        }
+
+        /// The last feature image QueryFeaturesPooled computed (pipeline-owned; for the simulator's checks).
+        public Mat LastQueryFeatureImage { get { return qCrop; } }
+
+        /// The retrieved image's descriptors: paper — SIFT on the decoded stored image; fast — the .ksdb's
+        /// (a cached Mat the pipeline owns: do not dispose it; with no stored features, a new Mat as paper).
+        public Mat DbDescriptors(int j) { return DbDescriptors(j, out bool _); }
+
+        Mat DbDescriptors(int j, out bool owned)
+        {
+            owned = false;
             if (Mode == "fast" && Db.HasFeatures)
             {
                 if (dbDescCache.TryGetValue(j, out Mat cached)) return cached;
@@ -226,17 +277,20 @@ namespace KsApr
                 var u8 = new Mat(k, Db.DescriptorDim, CvType.CV_8UC1);
                 if (k > 0) u8.put(0, 0, Db.Descriptors(j));
                 var f = new Mat();
-                u8.convertTo(f, CvType.CV_32F);
-                u8.Dispose();
-                if (dbDescCache.Count > 64) { foreach (var m in dbDescCache.Values) m.Dispose(); dbDescCache.Clear(); }
+                try { u8.convertTo(f, CvType.CV_32F); }
+                catch { f.Dispose(); throw; }
+                finally { u8.Dispose(); }
+                if (dbDescCache.Count >= DbDescCacheMax) { foreach (var m in dbDescCache.Values) m.Dispose(); dbDescCache.Clear(); }
                 dbDescCache[j] = f;
                 return f;
             }
             Mat stored;
             using (var buf = new MatOfByte(Db.ImageBytes(j))) stored = Imgcodecs.imdecode(buf, Imgcodecs.IMREAD_GRAYSCALE);
             var kp = new MatOfKeyPoint(); var d = new Mat();
-            dbSift.detectAndCompute(stored, new Mat(), kp, d);
-            stored.Dispose(); kp.Dispose();
+            try { dbSift.detectAndCompute(stored, dbMask, kp, d); }
+            catch { d.Dispose(); throw; }
+            finally { stored.Dispose(); kp.Dispose(); }
+            owned = true;
             return d;
         }
 
@@ -244,24 +298,61 @@ namespace KsApr
         public int GoodMatches(Mat q, Mat t)
         {
             if (q.rows() == 0 || t.rows() < 2) return 0;
-            var knn = new List<MatOfDMatch>();
-            matcher.knnMatch(q, t, knn, 2);
-            int good = 0;
-            foreach (MatOfDMatch m in knn)
+            lock (knn)  // the pooled list; every row (a native MatOfDMatch) disposed on every path
             {
-                DMatch[] p = m.toArray();
-                if (p.Length == 2 && p[0].distance < Cfg.Ratio * p[1].distance) good++;
+                try
+                {
+                    matcher.knnMatch(q, t, knn, 2);
+                    int good = 0;
+                    foreach (MatOfDMatch m in knn)
+                    {
+                        DMatch[] p = m.toArray();
+                        if (p.Length == 2 && p[0].distance < Cfg.Ratio * p[1].distance) good++;
+                    }
+                    return good;
+                }
+                finally { foreach (var m in knn) m.Dispose(); knn.Clear(); }
             }
-            return good;
         }
 
         /// Retrieval → query features (``speculative``: the worker thread's, awaited only when there is a
         /// candidate; else computed now from ``featureImage``) → stored features → match → decision.
         /// Never throws: a database failure is reason "bad_database", anything else "bad_image".
+        /// The Mats ``speculative`` / ``featureImage`` return are disposed here, on every path.
         public FrameResult Verify(string name, double[] pose, Func<Mat> featureImage, Func<Mat> speculative, FrameResult r = null)
+        {
+            Func<Mat> query = speculative != null ? (Func<Mat>)(() =>
+            {
+                var w = Stopwatch.StartNew();
+                Mat d = speculative();
+                Set(r, "query_wait", Ms(w));  // what the verification waited for the worker thread's SIFT
+                return d;
+            }) : () =>  // the sequential path: features only for frames with a candidate
+            {
+                var w = Stopwatch.StartNew();
+                Mat fi = featureImage();
+                try
+                {
+                    Set(r, "feature_preprocess", Ms(w));
+                    w.Restart();
+                    Mat d = QueryDescriptors(fi);
+                    Set(r, "query_features", Ms(w));
+                    return d;
+                }
+                finally { fi.Dispose(); }
+            };
+            r = r ?? new FrameResult { Name = name };
+            return VerifyCore(name, pose, query, true, r);
+        }
+
+        /// Verify with the query descriptors from ``query`` (called only when retrieval found a candidate);
+        /// ``ownsQuery``: whether its Mat is disposed here (false for QueryFeaturesPooled's).  Never throws.
+        public FrameResult VerifyCore(string name, double[] pose, Func<Mat> query, bool ownsQuery, FrameResult r = null)
         {
             r = r ?? new FrameResult { Name = name };
             var w = Stopwatch.StartNew();
+            Mat queryDesc = null, dbDesc = null;
+            bool dbOwned = false;
             try
             {
                 double n = pose == null || pose.Length != 7 ? 0 : Math.Sqrt(pose[3] * pose[3] + pose[4] * pose[4] + pose[5] * pose[5] + pose[6] * pose[6]);
@@ -274,36 +365,23 @@ namespace KsApr
                 Set(r, "retrieve", Ms(w));
                 if (j < 0) { r.Reason = "no_candidate"; return r; }
                 r.DbIndex = j;
-                Mat queryDesc = null;
-                if (speculative != null)
-                {
-                    w.Restart();
-                    queryDesc = speculative();
-                    Set(r, "query_wait", Ms(w));  // what the verification waited for the worker thread's SIFT
-                }
-                else  // the sequential path: features only for frames with a candidate
-                {
-                    w.Restart();
-                    Mat fi = featureImage();
-                    Set(r, "feature_preprocess", Ms(w));
-                    w.Restart();
-                    queryDesc = QueryDescriptors(fi);
-                    Set(r, "query_features", Ms(w));
-                    fi.Dispose();
-                }
+                queryDesc = query();
                 w.Restart();
-                Mat dbDesc = DbDescriptors(j);
+                dbDesc = DbDescriptors(j, out dbOwned);
                 Set(r, "db_features", Ms(w));
                 w.Restart();
                 r.Matches = GoodMatches(queryDesc, dbDesc);
                 Set(r, "match", Ms(w));
-                if (Mode == "paper") dbDesc.Dispose();
-                queryDesc.Dispose();
                 r.Keyframe = r.Matches >= Cfg.Gamma;
                 r.Reason = r.Keyframe ? "keyframe" : "few_matches";
             }
             catch (KsAprFormatException e) { r.Keyframe = false; r.Reason = "bad_database"; r.Error = e.Kind + ": " + e.Message; }
             catch (Exception e) { r.Keyframe = false; r.Reason = "bad_image"; r.Error = e.GetType().Name + ": " + e.Message; }
+            finally
+            {
+                if (dbOwned && dbDesc != null) dbDesc.Dispose();
+                if (ownsQuery && queryDesc != null) queryDesc.Dispose();
+            }
             return r;
         }
 
@@ -312,8 +390,11 @@ namespace KsApr
 
         public void Dispose()
         {
+            if (disposed) return;
+            disposed = true;
             foreach (var m in dbDescCache.Values) m.Dispose();
             dbDescCache.Clear();
+            foreach (var m in new Mat[] { aC3, aImg, aScaled, qGray, qSmall, qCrop, qDesc, qMask, dbMask, qKp }) m.Dispose();
             querySift.Dispose(); dbSift.Dispose(); matcher.Dispose();
         }
     }

@@ -1,0 +1,195 @@
+"""``ksapr-export unity --simulate BUNDLE --app``: run the bundle's real ``KsAprLocalizer`` MonoBehaviour
+under mono on native OpenCV, with faults, and check it against the bundle's pipeline (``--simulate``
+without ``--app``) and the Python reference.
+
+The harness (``sim/KsAprAppSim.cs``) plays Unity: ``Start`` (a coroutine) → N × (``TrySubmit`` +
+``Update`` ticks) → ``OnDestroy``, with ``sim/UnitySim.cs`` standing in for ``Texture2D``,
+``XRCpuImage``, ``UnityWebRequest``, an AR camera ``Transform`` that moves along a scripted path
+(0.5 m/s, 60°/s) and an Inference Engine ``Worker`` that replays the pose file with a readback latency
+of ``latency`` ticks.  OpenCV for Unity's API comes from ``sim/OpenCVForUnityShim.cs`` (the 3.0.0–3.0.2
+layout, or 3.0.4's with ``layout="3.0.4"``), which counts live native Mats and concurrent SIFT calls.
+
+Faults (``faults="all"``): ``texture`` (a texture that is not readable), ``missing_model`` (no model
+asset: a null worker), ``verify_exception`` (an exception inside knnMatch / the query SIFT),
+``no_candidate_run`` (a run of ``nocand`` frames outside the mapped area, and one of a third of it to
+show the native-Mat high-water mark does not grow), ``destroy_in_flight`` (``OnDestroy`` while a frame
+is scheduled, and while it is verifying).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ksapr.errors import BundleError
+
+FAULTS = ("texture", "missing_model", "verify_exception", "no_candidate_run", "destroy_in_flight")
+LAYOUTS = {"3.0.2": [], "3.0.4": ["-define:KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER"]}  # OpenCV for Unity's API layouts
+
+
+def bundle_scripts(bundle: Path) -> list[Path]:
+    """The bundle's C# scripts, wherever the layout keeps them (the UPM package's Runtime/)."""
+    from ksapr.unity_bridge.bundle import SCRIPTS, scripts_dir
+
+    d = scripts_dir(bundle)
+    srcs = [d / n for n in SCRIPTS]
+    for s in srcs:
+        if not s.is_file():
+            raise BundleError(f"{bundle}: the bundle lacks {s.relative_to(bundle)}; rebuild it with this ksapr")
+    return srcs
+
+
+def compile_app(bundle: Path, layout: str = "3.0.2") -> tuple[Path, Path]:
+    """(folder of libksapr_cv_shim.so, the app harness exe built from the bundle's scripts)."""
+    from ksapr.unity_bridge import simulate as sim
+
+    if layout not in LAYOUTS:
+        raise BundleError(f"unknown OpenCV for Unity layout {layout!r}; one of {sorted(LAYOUTS)}")
+    tools = sim._tools()
+    libdir = sim.build_shim(tools)
+    cs = [sim.SIM / "KsAprAppSim.cs", sim.SIM / "OpenCVForUnityShim.cs", sim.SIM / "UnitySim.cs", *bundle_scripts(bundle)]
+    defines = ["-define:UNITY_5_3_OR_NEWER", *LAYOUTS[layout]]
+    exe = sim.compile_cs(tools, cs, defines, "app")
+    return libdir, exe
+
+
+def _pipeline_frames(bundle: str, pred: str, image_root: str, mode: str) -> dict:
+    from ksapr.unity_bridge.simulate import simulate
+
+    rep = simulate(bundle, pred, image_root, mode)
+    return {f["name"]: f["csharp"] for f in rep.frames}, rep
+
+
+def simulate_app(
+    bundle: str,
+    pred: str,
+    image_root: str,
+    mode: str = "fast",
+    faults: str | tuple = "all",
+    nocand: int = 300,
+    dump_n: int = 5,
+    platform: str = "desktop",
+    latency: int = 3,
+    tick_ms: int = 1,
+    layout: str = "3.0.2",
+    rounds: int = 2,
+    compare: bool = True,
+) -> dict:
+    """Run the harness; the report ``ksapr-export unity --simulate BUNDLE --app --json`` prints."""
+    from ksapr.imageio import read_image
+    from ksapr.runtime.apr import PreprocessRule
+    from ksapr.runtime.database import open_database
+    from ksapr.runtime.features import preprocess
+    from ksapr.unity_bridge.bundle import read_manifest
+
+    if mode not in ("paper", "fast"):
+        raise BundleError(f"--mode must be paper or fast, got {mode!r}")
+    if platform not in ("desktop", "android"):
+        raise BundleError(f"platform must be desktop or android, got {platform!r}")
+    kinds = FAULTS if faults == "all" else tuple(f for f in (faults.split(",") if isinstance(faults, str) else faults) if f)
+    bad = sorted(set(kinds) - set(FAULTS))
+    if bad:
+        raise BundleError(f"--faults: unknown kind(s) {bad}; use 'all' or a comma list of {', '.join(FAULTS)}")
+    root = Path(bundle)
+    mpath, man = read_manifest(root)
+    libdir, exe = compile_app(root, layout)
+    scene_rel = mpath.parent.relative_to(root / "Assets" / "StreamingAssets").as_posix()
+    with tempfile.TemporaryDirectory(prefix="ksapr-app-") as tmp:
+        tmp = Path(tmp)
+        (tmp / "dump").mkdir()
+        out = tmp / "out.json"
+        argv = [shutil.which("mono"), str(exe), "--streaming", str(root / "Assets" / "StreamingAssets"), "--scene", scene_rel,
+                "--poses", str(pred), "--image-root", str(image_root), "--mode", mode, "--faults", ",".join(kinds),
+                "--nocand", str(nocand), "--dump", str(tmp / "dump"), "--dump-n", str(dump_n), "--latency", str(latency),
+                "--tick-ms", str(tick_ms), "--platform", platform, "--persistent", str(tmp / "persistent"),
+                "--rounds", str(rounds), "--out", str(out)]  # fmt: skip
+        env = {**os.environ, "LD_LIBRARY_PATH": f"{libdir}:{os.environ.get('LD_LIBRARY_PATH', '')}"}
+        r = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=3600)
+        if r.returncode != 0 or not out.is_file():
+            raise BundleError(f"the app harness failed (exit {r.returncode}): {(r.stderr or r.stdout).strip()[-800:]}")
+        raw = json.loads(out.read_text())
+        pre = man["model"]["preprocess"]
+        rule = PreprocessRule(pre["rule"], tuple(pre["size"]), int(pre.get("short_side", 0)))
+        apr_diffs = []
+        for k, name in enumerate(raw["input_names"]):
+            x = np.fromfile(tmp / "dump" / f"in{k}.f32", dtype=np.float32)
+            apr_diffs.append(float(np.abs(x - rule.apply(read_image(Path(image_root) / name)).ravel()).max()))
+        with open_database(mpath.parent / "database.ksdb") as db:
+            fopts = db.feature_options
+            n_db = db.n
+        feat_equal = []
+        feat_list = tmp / "dump" / "feat.txt"
+        for k, line in enumerate(feat_list.read_text().splitlines() if feat_list.is_file() else []):
+            name, h, w = line.rsplit(" ", 2)
+            cs = np.fromfile(tmp / "dump" / f"feat{k}.u8", dtype=np.uint8).reshape(int(h), int(w))
+            feat_equal.append(bool(np.array_equal(cs, preprocess(read_image(Path(image_root) / name), fopts))))
+    frames = raw.pop("frames")
+    report = {"mode": mode, "layout": layout, "platform": platform, "native_opencv": raw["native_opencv"]}
+    near = [f for f in frames if not f["far"] and f["error"] is None and f["reason"] != "error"]
+    if compare:
+        want, _ = _pipeline_frames(bundle, pred, image_root, mode)
+        keys = ("keyframe", "reason", "matches", "db_index")
+        same = [all(f[k] == want[f["name"]][k] for k in keys) for f in near if f["name"] in want]
+        report["decisions_equal_pipeline"] = float(np.mean(same)) if same else float("nan")
+        report["decisions_compared"] = len(same)
+    far = [f for f in frames if f["far"]]
+    report["no_candidate_frames"] = len(far)
+    report["no_candidate_all_no_candidate"] = all(f["reason"] == "no_candidate" for f in far)
+    report["faults"] = {k: raw["faults"].get(k, {"injected": 0, "recovered": 0}) for k in kinds}
+    runs = raw["no_candidate_runs"]
+    report["wedged"] = bool(
+        any(v["recovered"] < v["injected"] for v in report["faults"].values())
+        or raw["pending_tasks_before_destroy"] != 0
+        or not near
+    )
+    report["max_concurrent_sift"] = max((x["max_concurrent_sift"] for x in runs), default=None)
+    report["live_mats_max"] = {str(x["frames"]): x["live_mats_max"] for x in runs}
+    report["no_candidate_runs"] = runs
+    for k in ("live_mats_end", "mats_finalized_undisposed", "live_tensors_end", "live_workers_end"):
+        report[k] = raw[k]
+    cap, dlv = raw["anchor_error_cm"], raw["anchor_error_cm_delivery_time"]
+    report["anchor_error_cm"] = max(cap) if cap else None
+    report["anchor_error_cm_delivery_time"] = float(np.median(dlv)) if dlv else None
+    report["anchor_error_cm_delivery_time_max"] = max(dlv) if dlv else None
+    report["anchor_keyframes"] = len(cap)
+    deg, deg_d = raw["anchor_error_deg"], raw["anchor_error_deg_delivery_time"]
+    report["anchor_error_deg"] = max(deg) if deg else None
+    report["anchor_error_deg_delivery_time"] = float(np.median(deg_d)) if deg_d else None
+    for k in ("frames_submitted", "frames_dropped", "frames_completed"):
+        report[k] = raw[k]
+    report["rgba_apr_input_max_abs_diff"] = max(apr_diffs) if apr_diffs else None
+    report["rgba_apr_inputs_compared"] = len(apr_diffs)
+    report["rgba_feature_image_equal"] = bool(feat_equal) and all(feat_equal)
+    report["rgba_feature_images_compared"] = len(feat_equal)
+    report["db_images"] = n_db
+    report["db_file_bytes"] = (mpath.parent / "database.ksdb").stat().st_size
+    report["db_resident_bytes"] = raw["db_resident_bytes"]
+    report["db_index_bytes"] = raw["db_index_bytes"]
+    report["db_cache_bound"] = raw["db_cache_bound"]
+    report["db_resident_bound"] = raw["db_index_bytes"] + raw["db_cache_bound"]
+    report["orientation"] = raw["orientation"]
+    report["load_errors"] = raw["load_errors"]
+    report["errors_logged"] = raw["errors_logged"]
+    report["web_requests"] = raw["web_requests"]
+    report["frames"] = frames
+    return report
+
+
+def summary(r: dict) -> str:
+    f = ", ".join(f"{k} {v['recovered']}/{v['injected']}" for k, v in r["faults"].items())
+    return (
+        f"app ({r['mode']}, OpenCV for Unity {r['layout']} layout, native OpenCV {r['native_opencv']}): decisions = pipeline "
+        f"{r.get('decisions_equal_pipeline', float('nan')):.3f} over {r.get('decisions_compared', 0)} frames; faults recovered {f}; "
+        f"wedged {r['wedged']}; max concurrent SIFT {r['max_concurrent_sift']}; live Mats at end {r['live_mats_end']}, "
+        f"high-water {r['live_mats_max']}; anchor error {r['anchor_error_cm']} cm (delivery-time rule: median "
+        f"{r['anchor_error_cm_delivery_time']} cm); frames submitted/dropped/completed {r['frames_submitted']}/"
+        f"{r['frames_dropped']}/{r['frames_completed']}; RGBA APR input max |Δ| {r['rgba_apr_input_max_abs_diff']}, feature "
+        f"images equal {r['rgba_feature_image_equal']}; database resident {r['db_resident_bytes']} B of "
+        f"{r['db_file_bytes']} B (bound {r['db_resident_bound']} B)"
+    )

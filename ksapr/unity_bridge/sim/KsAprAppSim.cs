@@ -1,0 +1,381 @@
+// ksapr app harness: drives the bundle's real KsAprLocalizer MonoBehaviour under mono on native OpenCV
+// (ksapr-export unity --simulate BUNDLE --app).  Unity's part is played by UnitySim.cs: Start (as a
+// coroutine) → N × (TrySubmit + Update ticks) → OnDestroy; an Inference Engine Worker that replays the
+// pose file with a readback latency of --latency ticks; an AR camera Transform moving along a scripted
+// path; Texture2D / XRCpuImage frames made from the photos.  Faults injected (--faults all): a texture
+// that is not readable, a missing model (null worker), an exception inside verification (knnMatch, the
+// query SIFT), a run of no-candidate frames, OnDestroy while a frame is in flight.  Writes one JSON
+// object (--out) with every completed frame and the probes (live native Mats, SIFT concurrency, anchor).
+using System;
+using System.Collections;
+using System.Collections.Generic;
+using System.Diagnostics;
+using System.Globalization;
+using System.IO;
+using System.Linq;
+using System.Reflection;
+using System.Text;
+using System.Threading;
+using KsApr;
+using OpenCVForUnity.CoreModule;
+using OpenCVForUnity.ImgcodecsModule;
+using OpenCVForUnity.ImgprocModule;
+using Unity.InferenceEngine;
+using UnityEngine;
+using UnityEngine.Networking;
+using UnityEngine.XR.ARSubsystems;
+
+static class KsAprAppSim
+{
+    static readonly Dictionary<string, string> A = new Dictionary<string, string>();
+    static string Arg(string k, string d = null) { return A.TryGetValue(k, out string v) ? v : d; }
+    static string D(double v) { return double.IsNaN(v) ? "null" : v.ToString("R", CultureInfo.InvariantCulture); }
+    static string J(string s) { return s == null ? "null" : "\"" + s.Replace("\\", "\\\\").Replace("\"", "\\\"").Replace("\n", " ") + "\""; }
+
+    class Frame { public bool Far; public string Name; public float[] Pose; public byte[] Upright; public int W, H; public Texture2D Tex; }
+    static List<Frame> frames = new List<Frame>();
+    static readonly List<string> done = new List<string>();     // completed frames, JSON
+    static readonly Dictionary<string, int> injected = new Dictionary<string, int>(), recovered = new Dictionary<string, int>();
+    static string mode, scene;
+    static int tickMs;
+    static Frame current;                                       // the frame whose pose the worker replays
+    static readonly List<string> inputNames = new List<string>();
+    static readonly Stopwatch simClock = Stopwatch.StartNew();
+    static int dumpN, featDumped;
+    static string dumpDir;
+
+    // The AR camera: the session pose at capture of frame k is W⁻¹ · U_k (U_k: the frame's pose in Unity),
+    // then it keeps moving at 0.5 m/s along its x axis and 60°/s about its y axis until the next capture.
+    // W (world_T_session): the session origin 0.3 m beside the first frame's camera, turned 35° (set in Main).
+    static Matrix4x4 W = Matrix4x4.identity;
+    static Matrix4x4 captureSession = Matrix4x4.identity;
+    static double captureTime;
+    static Transform cam;
+    static readonly List<double> anchorErr = new List<double>(), anchorErrDelivery = new List<double>(), anchorDeg = new List<double>(), anchorDegDelivery = new List<double>();
+
+    static void MoveCamera()
+    {
+        double dt = simClock.Elapsed.TotalSeconds - captureTime;
+        var motion = Matrix4x4.TRS(new Vector3((float)(0.5 * dt), 0, 0), Quaternion.AngleAxis((float)(60 * dt), new Vector3(0, 1, 0)), Vector3.one);
+        Matrix4x4 m = captureSession * motion;
+        cam.position = m.GetColumn(3);
+        cam.rotation = m.rotation;
+    }
+
+    static void Tick(KsAprLocalizer loc)
+    {
+        Thread.Sleep(tickMs);
+        SimInference.Tick++;
+        MoveCamera();
+        Invoke(loc, "Update");
+    }
+
+    static object Invoke(KsAprLocalizer loc, string method)
+    {
+        return typeof(KsAprLocalizer).GetMethod(method, BindingFlags.Instance | BindingFlags.NonPublic | BindingFlags.Public).Invoke(loc, null);
+    }
+
+    static T Field<T>(object o, string f) { return (T)o.GetType().GetField(f, BindingFlags.Instance | BindingFlags.NonPublic).GetValue(o); }
+
+    static ModelAsset model = new ModelAsset { name = "model.onnx" };
+
+    static KsAprLocalizer NewLocalizer(string phase, bool withModel = true, bool withCamera = false)
+    {
+        var loc = new KsAprLocalizer { sceneFolder = scene, mode = mode, modelAsset = withModel ? model : null };
+        if (withCamera) loc.arCamera = cam;
+        loc.OnResult.AddListener(r => Record(loc, r, phase));
+        loc.OnPose.AddListener((p, q, kf) =>
+        {
+            if (!kf || !withCamera) return;
+            Matrix4x4 u = Matrix4x4.TRS(p, q, Vector3.one);
+            anchorErr.Add(100.0 * ((Vector3)loc.WorldFromSession.GetColumn(3) - (Vector3)W.GetColumn(3)).magnitude);
+            Matrix4x4 atDelivery = u * cam.localToWorldMatrix.inverse;  // the rule that reads the camera on arrival
+            anchorErrDelivery.Add(100.0 * ((Vector3)atDelivery.GetColumn(3) - (Vector3)W.GetColumn(3)).magnitude);
+            anchorDeg.Add(Quaternion.Angle(loc.WorldFromSession.rotation, W.rotation));
+            anchorDegDelivery.Add(Quaternion.Angle(atDelivery.rotation, W.rotation));
+        });
+        var e = (IEnumerator)Invoke(loc, "Start");
+        while (e.MoveNext()) { }
+        return loc;
+    }
+
+    static FrameResult last;
+    static string phaseNow = "normal";
+    static void Record(KsAprLocalizer loc, FrameResult r, string phase)
+    {
+        last = r;
+        phase = phaseNow;
+        var sb = new StringBuilder("{");
+        sb.Append("\"phase\":" + J(phase) + ",\"far\":" + (current != null && current.Far ? "true" : "false") + ",\"name\":" + J(r.Name) + ",\"keyframe\":" + (r.Keyframe ? "true" : "false") + ",\"reason\":" + J(r.Reason));
+        sb.Append(",\"matches\":" + (r.Matches < 0 ? "null" : r.Matches.ToString()) + ",\"db_index\":" + r.DbIndex + ",\"error\":" + J(r.Error));
+        sb.Append(",\"ms\":{" + string.Join(",", r.Ms.Select(kv => J(kv.Key) + ":" + D(kv.Value))) + "}}");
+        lock (done) done.Add(sb.ToString());
+        if (dumpDir != null && featDumped < dumpN && r.DbIndex >= 0 && r.Error == null && phase == "normal")
+        {
+            var p = Field<KsAprPipeline>(loc, "pipeline");
+            Mat fi = p.LastQueryFeatureImage;  // this frame's (the slot ran no other SIFT since)
+            var b = new byte[fi.total()];
+            fi.get(0, 0, b);
+            File.WriteAllBytes(Path.Combine(dumpDir, "feat" + featDumped + ".u8"), b);
+            File.AppendAllText(Path.Combine(dumpDir, "feat.txt"), r.Name + " " + fi.rows() + " " + fi.cols() + "\n");
+            featDumped++;
+        }
+    }
+
+    /// Submit f (or the given texture) once the component is idle; tick until its result arrives.
+    static FrameResult RunOne(KsAprLocalizer loc, Frame f, Texture2D tex = null, int maxTicks = 200000)
+    {
+        for (int t = 0; loc.Busy && t < maxTicks; t++) Tick(loc);
+        last = null;
+        Capture(f);
+        if (!loc.TrySubmit(tex ?? f.Tex, f.Name)) return null;
+        for (int t = 0; last == null && t < maxTicks; t++) Tick(loc);
+        return last;
+    }
+
+    static void Capture(Frame f)
+    {
+        current = f;
+        PoseConversion.DatasetToUnity(new double[] { f.Pose[0], f.Pose[1], f.Pose[2] }, new double[] { f.Pose[3], f.Pose[4], f.Pose[5], f.Pose[6] },
+            cameraAxes, out Vector3 p, out Quaternion q);
+        captureSession = W.inverse * Matrix4x4.TRS(p, q, Vector3.one);
+        captureTime = simClock.Elapsed.TotalSeconds;
+        MoveCamera();
+    }
+
+    static string cameraAxes;
+    static int submitted, dropped;
+
+    static void Count(Dictionary<string, int> d, string k, int n = 1) { d[k] = (d.TryGetValue(k, out int v) ? v : 0) + n; }
+
+    static bool Ok(FrameResult r) { return r != null && r.Error == null && r.Reason != "error"; }
+
+    static int Main(string[] args)
+    {
+        for (int i = 0; i + 1 < args.Length; i += 2) A[args[i].TrimStart('-')] = args[i + 1];
+        mode = Arg("mode", "fast"); scene = Arg("scene");
+        tickMs = int.Parse(Arg("tick-ms", "2"));
+        SimInference.LatencyTicks = int.Parse(Arg("latency", "3"));
+        dumpN = int.Parse(Arg("dump-n", "0")); dumpDir = Arg("dump");
+        SimInference.DumpInputs = dumpN;
+        var faults = new HashSet<string>((Arg("faults", "") == "all" ? "texture,missing_model,verify_exception,no_candidate_run,destroy_in_flight" : Arg("faults", "")).Split(new[] { ',' }, StringSplitOptions.RemoveEmptyEntries));
+        int nocand = int.Parse(Arg("nocand", "300"));
+        Application.streamingAssetsPath = Arg("streaming");
+        Application.persistentDataPath = Arg("persistent", Path.Combine(Path.GetTempPath(), "ksapr-app-persistent"));
+        if (Arg("platform", "desktop") == "android")
+        {
+            Application.platform = RuntimePlatform.Android;
+            SimApk.ApkPath = "/data/app/ksapr.apk"; SimApk.AssetsFolder = Application.streamingAssetsPath;
+            Application.streamingAssetsPath = "jar:file://" + SimApk.ApkPath + "!/assets";
+        }
+        Core.setNumThreads(1);
+        cam = new Transform();
+        SimInference.PoseSource = () => { if (inputNames.Count < dumpN) inputNames.Add(current.Name); return current.Pose; };
+
+        // Frames: the pose file's names and poses; the photos as Unity would hold them.
+        foreach (var l in File.ReadAllLines(Arg("poses")))
+        {
+            var t = l.Split('#')[0].Split((char[])null, StringSplitOptions.RemoveEmptyEntries);
+            if (t.Length < 8) continue;
+            var f = new Frame { Name = t[0], Pose = t.Skip(1).Take(7).Select(x => float.Parse(x, CultureInfo.InvariantCulture)).ToArray() };
+            using (Mat bgr = Imgcodecs.imread(Path.Combine(Arg("image-root"), f.Name), Imgcodecs.IMREAD_COLOR))
+            using (var rgbaM = new Mat())
+            using (var flipped = new Mat())
+            {
+                if (bgr.empty()) { Console.Error.WriteLine("cannot read " + f.Name); return 3; }
+                Imgproc.cvtColor(bgr, rgbaM, Imgproc.COLOR_BGR2RGBA);
+                f.W = rgbaM.cols(); f.H = rgbaM.rows();
+                f.Upright = new byte[f.W * f.H * 4];
+                rgbaM.get(0, 0, f.Upright);
+                Core.flip(rgbaM, flipped, 0);                   // Unity's textures are bottom-up
+                var raw = new byte[f.Upright.Length];
+                flipped.get(0, 0, raw);
+                f.Tex = new Texture2D(f.W, f.H, TextureFormat.RGBA32) { name = f.Name };
+                f.Tex.LoadRawTextureData(raw);
+            }
+            frames.Add(f);
+        }
+        long matsBaseline = SimProbe.LiveMats;
+        W = Matrix4x4.identity;  // until the database's camera axes are known (below)
+        var outp = new StringBuilder("{");
+
+        // 1. The normal run (AR camera moving), with texture and verification faults on the way.
+        var loc = NewLocalizer("normal", true, true);
+        outp.Append("\"load_errors\":[" + string.Join(",", UnityEngine.Debug.Errors.Select(J)) + "],");
+        if (!loc.Ready) { Console.WriteLine(outp.ToString() + "\"fatal\":\"the localizer did not load\"}"); return 4; }
+        outp.Append("\"orientation\":" + J(loc.Orientation) + ",");
+        cameraAxes = loc.Database.CameraAxes;
+        {
+            Frame f0 = frames[0];
+            PoseConversion.DatasetToUnity(new double[] { f0.Pose[0], f0.Pose[1], f0.Pose[2] }, new double[] { f0.Pose[3], f0.Pose[4], f0.Pose[5], f0.Pose[6] },
+                cameraAxes, out Vector3 p0, out Quaternion q0);
+            W = Matrix4x4.TRS(p0, q0, Vector3.one) * Matrix4x4.TRS(new Vector3(0.3f, 0, 0), Quaternion.AngleAxis(35f, new Vector3(0, 1, 0)), Vector3.one);
+        }
+        int rounds = int.Parse(Arg("rounds", "2")), completedOk = 0;
+        var attempts = new List<Frame>();
+        for (int r = 0; r < rounds; r++) attempts.AddRange(frames);
+        // The camera hands over a frame every frame-ticks ticks; a frame offered while one is in flight is dropped.
+        int frameTicks = int.Parse(Arg("frame-ticks", "4"));
+        int k = 0, safety = 0;
+        var pending = new Queue<Frame>(attempts);
+        while (pending.Count > 0 && safety++ < 1000000)
+        {
+            for (int t = 0; t < frameTicks; t++) Tick(loc);
+            Frame f = pending.Peek();
+            var keep = new object[] { current, captureSession, captureTime };
+            Capture(f);
+            submitted++;
+            if (!loc.TrySubmit(f.Tex, f.Name))  // dropped (offered again later); the camera moves on unperturbed
+            {
+                dropped++;
+                current = (Frame)keep[0]; captureSession = (Matrix4x4)keep[1]; captureTime = (double)keep[2];
+                MoveCamera();
+                continue;
+            }
+            pending.Dequeue();
+            k++;
+        }
+        while (loc.Busy) Tick(loc);
+        completedOk = done.Count;
+
+        phaseNow = "texture";
+        if (faults.Contains("texture"))
+            for (int i = 0; i < 3; i++)
+            {
+                Frame f = frames[i % frames.Count];
+                var bad = new Texture2D(f.W, f.H, TextureFormat.RGBA32) { name = f.Name + " (not readable)", isReadable = false };
+                var r = RunOne(loc, f, bad);
+                Count(injected, "texture");
+                var after = RunOne(loc, frames[(i + 1) % frames.Count]);
+                if (r != null && r.Reason == "error" && r.Error.StartsWith("texture:") && Ok(after)) Count(recovered, "texture");
+            }
+        phaseNow = "verify_exception";
+        if (faults.Contains("verify_exception"))
+            for (int i = 0; i < 4; i++)
+            {
+                Frame f = frames[(i + 3) % frames.Count];
+                if (i % 2 == 0) SimFaults.KnnMatch = 1; else SimFaults.DetectAndCompute = 1;
+                var r = RunOne(loc, f);
+                SimFaults.KnnMatch = 0; SimFaults.DetectAndCompute = 0;
+                Count(injected, "verify_exception");
+                var after = RunOne(loc, frames[(i + 4) % frames.Count]);
+                if (r != null && r.Error != null && r.Error.Contains("injected fault") && !r.Keyframe && Ok(after)) Count(recovered, "verify_exception");
+            }
+
+        // 2. No-candidate runs (poses far outside the mapped area): SIFT concurrency and native Mats.
+        var far = frames.Select(f => new Frame { Far = true, Name = f.Name, Pose = new[] { f.Pose[0] + 1000f, f.Pose[1], f.Pose[2], f.Pose[3], f.Pose[4], f.Pose[5], f.Pose[6] }, Tex = f.Tex, W = f.W, H = f.H }).ToList();
+        var runs = new List<string>();
+        phaseNow = "no_candidate";
+        foreach (int n in faults.Contains("no_candidate_run") ? new[] { nocand / 3, nocand } : new int[0])
+        {
+            SimProbe.ResetSiftMax(); SimProbe.ResetLiveMatsMax();
+            int nc = 0, spec0 = loc.Speculated, def0 = loc.Deferred;
+            var w = Stopwatch.StartNew();
+            for (int i = 0; i < n; i++)
+            {
+                var r = RunOne(loc, far[i % far.Count]);
+                if (r != null && r.Reason == "no_candidate") nc++;
+            }
+            runs.Add("{\"frames\":" + n + ",\"no_candidate\":" + nc + ",\"speculated\":" + (loc.Speculated - spec0) + ",\"deferred\":" + (loc.Deferred - def0) + ",\"max_concurrent_sift\":" + SimProbe.SiftMaxConcurrent
+                + ",\"live_mats_max\":" + (SimProbe.LiveMatsMax - matsBaseline) + ",\"ms\":" + D(w.Elapsed.TotalMilliseconds) + "}");
+            if (n == nocand)
+            {
+                Count(injected, "no_candidate_run");
+                var after = RunOne(loc, frames[0]);
+                if (nc == n && SimProbe.SiftMaxConcurrent <= 1 && Ok(after)) Count(recovered, "no_candidate_run");
+            }
+        }
+        outp.Append("\"no_candidate_runs\":[" + string.Join(",", runs) + "],");
+
+        // 3. A missing model: frames are 'error' results; once the asset is assigned, frames complete.
+        phaseNow = "missing_model";
+        if (faults.Contains("missing_model"))
+        {
+            int before = UnityEngine.Debug.Errors.Count;
+            var nm = NewLocalizer("missing_model", false);
+            bool logged = UnityEngine.Debug.Errors.Count == before + 1 && UnityEngine.Debug.Errors.Last().Contains("model.onnx");
+            var rs = new List<FrameResult> { RunOne(nm, frames[1]), RunOne(nm, frames[2]) };
+            nm.modelAsset = model;
+            var after = RunOne(nm, frames[3]);
+            foreach (var r in rs)
+            {
+                Count(injected, "missing_model");
+                if (logged && r != null && r.Reason == "error" && r.Error.Contains("no model") && Ok(after)) Count(recovered, "missing_model");
+            }
+            Invoke(nm, "OnDestroy");
+        }
+
+        // 4. OnDestroy while a frame is in flight (scheduled; verifying).
+        phaseNow = "destroy_in_flight";
+        if (faults.Contains("destroy_in_flight"))
+            foreach (var state in new[] { FrameState.Scheduled, FrameState.Verifying })
+            {
+                var dl = NewLocalizer("destroy_in_flight");
+                int resultsBefore = done.Count;
+                Capture(frames[4]);
+                bool sub = dl.TrySubmit(frames[4].Tex, frames[4].Name);
+                for (int t = 0; sub && dl.State != state && dl.Busy && t < 100000; t++) Tick(dl);
+                bool inFlight = dl.State == state;
+                var w = Stopwatch.StartNew();
+                Invoke(dl, "OnDestroy");
+                double ms = w.Elapsed.TotalMilliseconds;
+                bool refused = !dl.TrySubmit(frames[5].Tex, frames[5].Name);
+                Count(injected, "destroy_in_flight");
+                var after = RunOne(loc, frames[5]);
+                if (sub && inFlight && dl.PendingTasks == 0 && refused && done.Count == resultsBefore + (after != null ? 1 : 0) && ms <= dl.shutdownTimeoutMs + 500 && Ok(after))
+                    Count(recovered, "destroy_in_flight");
+            }
+
+        // 5. The AR Foundation entry: XRCpuImage in the sensor's landscape orientation.
+        phaseNow = "cpuimage";
+        if (Arg("cpuimage", "1") == "1")
+        {
+            var cl = NewLocalizer("cpuimage");
+            int code = KsAprLocalizer.RotateCode(cl.Orientation);
+            int inverse = code < 0 ? -1 : code == Core.ROTATE_180 ? Core.ROTATE_180 : 2 - code;  // 90 cw ↔ 90 ccw
+            foreach (var f in frames)
+            {
+                using (var up = new Mat(f.H, f.W, CvType.CV_8UC4))
+                using (var s = new Mat())
+                {
+                    up.put(0, 0, f.Upright);
+                    if (inverse >= 0) Core.rotate(up, s, inverse); else up.copyTo(s);
+                    var b = new byte[s.total() * 4];
+                    s.get(0, 0, b);
+                    var img = new XRCpuImage(b, s.cols(), s.rows(), simClock.Elapsed.TotalSeconds);
+                    for (int t = 0; cl.Busy && t < 200000; t++) Tick(cl);
+                    last = null; Capture(f);
+                    if (cl.TrySubmit(img, f.Name)) for (int t = 0; last == null && t < 200000; t++) Tick(cl);
+                    img.Dispose();
+                }
+            }
+            Invoke(cl, "OnDestroy");
+        }
+
+        long resident = loc.Database.ResidentBytes, bound = loc.Database.CacheBound, index = loc.Database.IndexBytes;
+        int pendingMain = loc.PendingTasks;
+        Invoke(loc, "OnDestroy");
+        foreach (var f in frames) f.Tex = null;
+        GC.Collect(); GC.WaitForPendingFinalizers(); GC.Collect();
+        outp.Append("\"frames\":[" + string.Join(",\n", done) + "],");
+        outp.Append("\"faults\":{" + string.Join(",", injected.Keys.Select(key => J(key) + ":{\"injected\":" + injected[key] + ",\"recovered\":" + (recovered.TryGetValue(key, out int v) ? v : 0) + "}")) + "},");
+        outp.Append("\"frames_submitted\":" + submitted + ",\"frames_dropped\":" + dropped + ",\"frames_completed\":" + completedOk + ",");
+        outp.Append("\"live_mats_end\":" + (SimProbe.LiveMats - matsBaseline) + ",\"mats_finalized_undisposed\":" + SimProbe.FinalizedUndisposed + ",");
+        outp.Append("\"live_tensors_end\":" + SimInference.LiveTensors + ",\"live_workers_end\":" + SimInference.LiveWorkers + ",");
+        outp.Append("\"anchor_error_cm\":[" + string.Join(",", anchorErr.Select(D)) + "],\"anchor_error_cm_delivery_time\":[" + string.Join(",", anchorErrDelivery.Select(D)) + "],");
+        outp.Append("\"db_resident_bytes\":" + resident + ",\"db_cache_bound\":" + bound + ",\"db_index_bytes\":" + index + ",\"web_requests\":" + SimApk.Requests + ",");
+        outp.Append("\"input_names\":[" + string.Join(",", inputNames.Select(J)) + "],");
+        outp.Append("\"errors_logged\":[" + string.Join(",", UnityEngine.Debug.Errors.Select(J)) + "],");
+        outp.Append("\"pending_tasks_before_destroy\":" + pendingMain + ",\"native_opencv\":" + J(Core.VERSION) + "}");
+        if (dumpDir != null)
+            for (int i = 0; i < SimInference.Inputs.Count; i++)
+            {
+                var x = SimInference.Inputs[i];
+                var bytes = new byte[4 * x.Length];
+                Buffer.BlockCopy(x, 0, bytes, 0, bytes.Length);
+                File.WriteAllBytes(Path.Combine(dumpDir, "in" + i + ".f32"), bytes);
+            }
+        File.WriteAllText(Arg("out"), outp.ToString());
+        return 0;
+    }
+}

@@ -1,0 +1,35 @@
+// ksapr — sample scene script (package sample "KS-APR scene", scene "{{SCENE}}", ksapr {{KSAPR_VERSION}}):
+// feeds AR Foundation's camera frames to KsAprLocalizer and logs the results.  Put it on the GameObject
+// that holds KsAprLocalizer; assign the scene's ARCameraManager (on the AR Camera of the XR Origin).
+// AR Foundation's documented pattern: TryAcquireLatestCpuImage in frameReceived, dispose the image after
+// use (TrySubmit converts it synchronously, so it can be disposed right away).
+using KsApr;
+using UnityEngine;
+using UnityEngine.XR.ARFoundation;
+using UnityEngine.XR.ARSubsystems;
+
+public class KsAprSceneSample : MonoBehaviour
+{
+    public ARCameraManager cameraManager;
+    public KsAprLocalizer localizer;
+    int frame;
+
+    void OnEnable()
+    {
+        if (localizer == null) localizer = GetComponent<KsAprLocalizer>();
+        if (cameraManager != null) cameraManager.frameReceived += OnCameraFrame;
+        if (localizer != null) localizer.OnResult.AddListener(r => Debug.Log("KS-APR " + r.Name + ": " + r.Reason + (r.Error != null ? " (" + r.Error + ")" : "")));
+    }
+
+    void OnDisable()
+    {
+        if (cameraManager != null) cameraManager.frameReceived -= OnCameraFrame;
+    }
+
+    void OnCameraFrame(ARCameraFrameEventArgs args)
+    {
+        if (localizer == null || !localizer.Ready || localizer.Busy) return;  // dropped: one frame in flight at most
+        if (!cameraManager.TryAcquireLatestCpuImage(out XRCpuImage image)) return;
+        using (image) localizer.TrySubmit(image, "frame" + (frame++));
+    }
+}
