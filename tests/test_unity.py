@@ -6,6 +6,8 @@ import sys
 
 import numpy as np
 import pytest
+
+from ksapr import __version__
 from synth import export_random_posenet, make_7scenes, make_pose_onnx
 
 from ksapr.datasets import load_dataset
@@ -16,11 +18,11 @@ from ksapr.runtime.database import open_database
 from ksapr.runtime.features import FeatureOptions
 from ksapr.runtime.retrieval import PoseRetriever
 from ksapr.unity_bridge import bundle as bundle_mod
-from ksapr.unity_bridge.bundle import SCHEMA, SCRIPTS, TEMPLATES, build_bundle, verify_bundle
+from ksapr.unity_bridge.bundle import SCHEMA, SCRIPTS, TEMPLATES, build_bundle, scripts_dir, verify_bundle
 from ksapr.unity_bridge.pose_conversion import dataset_to_unity
 
 MCS, MONO = shutil.which("mcs"), shutil.which("mono")
-STUBS = __import__("pathlib").Path(__file__).parent / "unity_stubs" / "UnityStubs.cs"
+STUBS = TEMPLATES.parent / "sim" / "UnitySim.cs"  # runnable Unity / AR Foundation / Inference Engine stand-ins
 CHECK = __import__("pathlib").Path(__file__).parent / "csharp" / "KsAprCheck.cs"
 SHIM = TEMPLATES.parent / "sim" / "OpenCVForUnityShim.cs"  # OpenCV for Unity's documented API
 needs_mono = pytest.mark.usefixtures("mono")  # skips without mono; fails under CI=true (conftest.need_tools)
@@ -66,17 +68,24 @@ def test_bundle_layout_manifest_schema_verify(packed, tmp_path):
     rep = build_bundle(str(model), str(d / "lab.ksdb"), str(out), zip_=True, warn=lambda s: None)
     scene = out / "Assets" / "StreamingAssets" / "KSAPR" / "lab"
     assert (scene / "model.onnx").is_file() and (scene / "database.ksdb").is_file()
-    assert sorted(p.name for p in (out / "Assets" / "KSAPR" / "Scripts").iterdir()) == sorted(SCRIPTS)
+    pkg = out / "Packages" / "com.ksapr.localizer.lab"
+    assert scripts_dir(out) == pkg / "Runtime"
+    assert sorted(p.name for p in (pkg / "Runtime").iterdir()) == sorted([*SCRIPTS, "KsApr.Runtime.asmdef"])
+    assert [p.name for p in (pkg / "Samples~" / "KsAprScene").iterdir()] == ["KsAprSceneSample.cs"]
     man = json.loads((scene / "manifest.json").read_text())
     jsonschema.validate(man, json.loads(SCHEMA.read_text()))
+    assert man["orientation"] == "landscape_left" and man["package"] == {
+        "name": "com.ksapr.localizer.lab",
+        "version": __version__,
+    }
     assert man["params"] == {"d_th": 0.3, "gamma": 30, "ratio": 0.7} and man["unity"]["compatible"] is True
     assert man["model"]["preprocess"]["size"] == [64, 64] and man["database"]["n_images"] == 12
-    assert "{{" not in (out / "Assets/KSAPR/Scripts/KsAprLocalizer.cs").read_text()
+    assert "{{" not in (pkg / "Runtime/KsAprLocalizer.cs").read_text()
     assert rep.zip_path.is_file()
     r = verify_bundle(str(out))
     assert r.files == len(man["files"]) and r.retrieved_for_it == 2
 
-    (out / "Assets/KSAPR/Scripts/KsAprRetrieval.cs").write_text("// tampered\n")
+    (pkg / "Runtime/KsAprRetrieval.cs").write_text("// tampered\n")
     with pytest.raises(BundleError, match="KsAprRetrieval.cs: .*bytes|KsAprRetrieval.cs: sha256"):
         verify_bundle(str(out))
 
@@ -135,32 +144,72 @@ def test_lint_failure_warns_and_is_recorded(packed, tmp_path):
 
 
 @needs_mono
-def test_csharp_scripts_compile_against_unity_stubs(packed, tmp_path):
+@pytest.mark.parametrize("layout", ["3.0.2", "3.0.4"])
+def test_csharp_scripts_compile_against_both_opencv_for_unity_layouts(packed, tmp_path, layout):
+    """The package's scripts (and its sample) compile against the OpenCV for Unity 3.0.0–3.0.2 layout
+    (Features2dModule, OpenCVMatUtils) and the 3.0.4 one (FeaturesModule, OpenCVMatUnityUtils: only the
+    asmdef's version define tells them apart); against the other layout's shim they do not."""
     d, model = packed
     out = tmp_path / "b"
     build_bundle(str(model), str(d / "lab.ksdb"), str(out), warn=lambda s: None)
+    define = {"3.0.2": [], "3.0.4": ["-define:KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER"]}
     r = subprocess.run(
-        [MCS, "-target:library", f"-out:{tmp_path / 'stubs.dll'}", str(STUBS), str(SHIM)],
+        [MCS, "-target:library", *define[layout], f"-out:{tmp_path / 'stubs.dll'}", str(STUBS), str(SHIM)],
         capture_output=True,
         text=True,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    scripts = [str(out / "Assets/KSAPR/Scripts" / s) for s in SCRIPTS]
-    r = subprocess.run(
-        [
-            MCS,
-            "-target:library",
-            "-warnaserror+",
-            "-nowarn:162",
-            "-define:UNITY_5_3_OR_NEWER",
-            f"-r:{tmp_path / 'stubs.dll'}",
-            f"-out:{tmp_path / 'ksapr.dll'}",
-            *scripts,
-        ],
-        capture_output=True,
-        text=True,
-    )
+    scripts = [str(scripts_dir(out) / s) for s in SCRIPTS]
+    sample = str(next(out.glob("Packages/*/Samples~/KsAprScene/KsAprSceneSample.cs")))
+
+    def compile_(defines):
+        return subprocess.run(
+            [MCS, "-target:library", "-warnaserror+", "-nowarn:162", "-define:UNITY_5_3_OR_NEWER", *defines,
+             f"-r:{tmp_path / 'stubs.dll'}", f"-out:{tmp_path / 'ksapr.dll'}", *scripts, sample],
+            capture_output=True, text=True,
+        )  # fmt: skip
+
+    r = compile_(define[layout])
     assert r.returncode == 0, r.stdout + r.stderr
+    other = define["3.0.4" if layout == "3.0.2" else "3.0.2"]
+    r = compile_(other)  # the other layout's names do not exist in this shim
+    msg = r.stdout + r.stderr
+    assert r.returncode != 0 and ("Features2dModule" in msg or "FeaturesModule" in msg), msg
+
+
+def test_package_json_and_asmdef(packed, tmp_path):
+    """package.json: name, version = the kit's, dependencies with minimum versions; runtime .asmdef with the
+    OpenCV for Unity 3.0.4 version define; --verify refuses a package.json that lost a dependency."""
+    from ksapr.unity_bridge.bundle import OPENCV_3_0_4_DEFINE
+
+    d, model = packed
+    out = tmp_path / "b"
+    build_bundle(str(model), str(d / "lab.ksdb"), str(out), warn=lambda s: None)
+    pkg = out / "Packages" / "com.ksapr.localizer.lab"
+    pj = json.loads((pkg / "package.json").read_text())
+    assert pj["name"] == "com.ksapr.localizer.lab" and pj["version"] == __version__
+    assert pj["dependencies"] == {"com.unity.ai.inference": "2.2.0", "com.unity.xr.arfoundation": "5.1.0"}
+    assert pj["samples"][0]["path"] == "Samples~/KsAprScene" and (pkg / pj["samples"][0]["path"]).is_dir()
+    asm = json.loads((pkg / "Runtime" / "KsApr.Runtime.asmdef").read_text())
+    assert asm["name"] == "KsApr.Runtime" and "Unity.InferenceEngine" in asm["references"]
+    assert asm["versionDefines"] == [
+        {"name": "com.enoxsoftware.opencvforunity", "expression": "3.0.4", "define": OPENCV_3_0_4_DEFINE}
+    ]
+    readme = (out / "README.md").read_text()
+    assert "Add package from disk" in readme and "Packages/com.ksapr.localizer.lab/package.json" in readme
+    assert verify_bundle(str(out)).files == 11  # + manifest.json: the package, StreamingAssets, README
+    del pj["dependencies"]["com.unity.ai.inference"]
+    (pkg / "package.json").write_text(json.dumps(pj))
+    mp = out / "Assets/StreamingAssets/KSAPR/lab/manifest.json"
+    man = json.loads(mp.read_text())  # the manifest re-signed: only the package check can object
+    rel = "Packages/com.ksapr.localizer.lab/package.json"
+    man["files"][rel] = {
+        "bytes": (pkg / "package.json").stat().st_size,
+        "sha256": hashlib.sha256((pkg / "package.json").read_bytes()).hexdigest(),
+    }
+    mp.write_text(json.dumps(man))
+    with pytest.raises(BundleError, match=r"package.json: 'dependencies' is"):
+        verify_bundle(str(out))
 
 
 def run_check(tmp_path, db, queries):

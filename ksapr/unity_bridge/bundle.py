@@ -70,8 +70,13 @@ def package_json(scene: str) -> dict:
         "Needs OpenCV for Unity 3.0.x (Enox Software, Asset Store).",
         "unity": UNITY_MIN,
         "dependencies": dict(PACKAGE_DEPENDENCIES),
-        "samples": [{"displayName": "KS-APR scene", "description": "AR Foundation camera → KsAprLocalizer",
-                     "path": "Samples~/KsAprScene"}],  # fmt: skip
+        "samples": [
+            {
+                "displayName": "KS-APR scene",
+                "description": "AR Foundation camera → KsAprLocalizer",
+                "path": "Samples~/KsAprScene",
+            }
+        ],
         "author": {"name": "ksapr"},
     }
 

@@ -363,6 +363,7 @@ static class KsAprAppSim
         outp.Append("\"live_mats_end\":" + (SimProbe.LiveMats - matsBaseline) + ",\"mats_finalized_undisposed\":" + SimProbe.FinalizedUndisposed + ",");
         outp.Append("\"live_tensors_end\":" + SimInference.LiveTensors + ",\"live_workers_end\":" + SimInference.LiveWorkers + ",");
         outp.Append("\"anchor_error_cm\":[" + string.Join(",", anchorErr.Select(D)) + "],\"anchor_error_cm_delivery_time\":[" + string.Join(",", anchorErrDelivery.Select(D)) + "],");
+        outp.Append("\"anchor_error_deg\":[" + string.Join(",", anchorDeg.Select(D)) + "],\"anchor_error_deg_delivery_time\":[" + string.Join(",", anchorDegDelivery.Select(D)) + "],");
         outp.Append("\"db_resident_bytes\":" + resident + ",\"db_cache_bound\":" + bound + ",\"db_index_bytes\":" + index + ",\"web_requests\":" + SimApk.Requests + ",");
         outp.Append("\"input_names\":[" + string.Join(",", inputNames.Select(J)) + "],");
         outp.Append("\"errors_logged\":[" + string.Join(",", UnityEngine.Debug.Errors.Select(J)) + "],");

@@ -1,0 +1,187 @@
+"""The bundle's KsAprLocalizer MonoBehaviour executed under mono on native OpenCV
+(``ksapr-export unity --simulate BUNDLE --app``), with faults, against the pipeline and the Python
+reference; the vendor-faithful shim and the on-disk database reader."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from synth import export_random_posenet, make_7scenes, make_pose_onnx
+
+from ksapr.datasets import load_dataset
+from ksapr.export.cli import main as export_main
+from ksapr.export.dbpack import PackOptions, pack_dataset
+from ksapr.posefile import write_poses
+from ksapr.unity_bridge.app_sim import FAULTS, simulate_app
+
+HERE = Path(__file__).parent
+SIM = HERE.parent / "ksapr" / "unity_bridge" / "sim"
+TEMPLATES = HERE.parent / "ksapr" / "unity_bridge" / "templates"
+
+
+@pytest.fixture(scope="module")
+def tools():
+    from conftest import need_tools
+
+    need_tools("mcs", "mono", "g++", "pkg-config")
+
+
+@pytest.fixture(scope="module")
+def fox_bundle(shared_data, tmp_path_factory, tools):
+    """The fox split of the earlier Unity issue (every 5th photo a query, the other 40 the database;
+    d_th 1.0, γ 30), a random PoseNet-ResNet34, the APR trained on the upright (portrait) photos."""
+    pytest.importorskip("torch", reason="torch exports the PoseNet model")
+    d = tmp_path_factory.mktemp("foxapp")
+    ds = load_dataset(shared_data / "fox")
+    order = np.argsort(ds.names)
+    write_poses(d / "train.txt", ds.poses.subset([int(i) for k, i in enumerate(order) if k % 5 != 0]))
+    write_poses(d / "gt.txt", ds.poses.subset([int(i) for k, i in enumerate(order) if k % 5 == 0]))
+    fox = str(shared_data / "fox")
+    assert export_main(["db", "--dataset", fox, "--layout", "posefile", "--poses", str(d / "train.txt"),
+                        "--out", str(d / "fox.ksdb"), "--dth", "1.0", "--gamma", "30", "--quiet"]) == 0  # fmt: skip
+    assert export_random_posenet(d / "pn.onnx", "--quiet") == 0
+    argv = ["unity", "--model", str(d / "pn.onnx"), "--db", str(d / "fox.ksdb"), "--out", str(d / "b"),
+            "--orientation", "portrait"]  # fmt: skip
+    assert export_main(argv) == 0
+    return d, fox
+
+
+@pytest.fixture(scope="module")
+def fox_fast(fox_bundle):
+    """The must-show command, exactly as spelled, in fast mode."""
+    d, fox = fox_bundle
+    argv = ["ksapr-export", "unity", "--simulate", str(d / "b"), "--app", "--pred", str(d / "gt.txt"), "--image-root",
+            fox, "--mode", "fast", "--faults", "all", "--json"]  # fmt: skip
+    r = subprocess.run(argv, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+@pytest.mark.usefixtures("tools")
+def test_app_fox_fast_must_show(fox_fast):
+    r = fox_fast
+    assert r["decisions_equal_pipeline"] == 1.0 and r["decisions_compared"] >= 20
+    assert set(r["faults"]) == set(FAULTS)
+    for kind, v in r["faults"].items():
+        assert v["injected"] >= 1 and v["recovered"] == v["injected"], kind
+    assert r["wedged"] is False
+    assert r["no_candidate_all_no_candidate"] and r["no_candidate_frames"] == 400
+    assert r["max_concurrent_sift"] <= 1
+    runs = {x["frames"]: x for x in r["no_candidate_runs"]}
+    assert set(runs) == {100, 300} and runs[300]["deferred"] > 0  # the policy was exercised: frames deferred
+    assert r["live_mats_max"]["100"] == r["live_mats_max"]["300"] > 0
+    assert r["live_mats_end"] == 0 and r["mats_finalized_undisposed"] == 0
+    assert r["live_tensors_end"] == 0 and r["live_workers_end"] == 0
+    assert r["anchor_keyframes"] >= 10 and r["anchor_error_cm"] <= 0.5
+    assert r["anchor_error_cm_delivery_time"] > 1.0  # what reading the camera on arrival gives
+    assert r["frames_submitted"] == r["frames_dropped"] + r["frames_completed"] and r["frames_completed"] == 20
+    assert r["rgba_apr_input_max_abs_diff"] == 0 and r["rgba_apr_inputs_compared"] == 5
+    assert r["rgba_feature_image_equal"] is True and r["rgba_feature_images_compared"] == 5
+    assert r["db_resident_bytes"] <= r["db_index_bytes"] + r["db_cache_bound"]
+    assert r["db_index_bytes"] <= 4096 + 100 * r["db_images"]  # header + poses + index, not the blobs
+    assert r["db_resident_bytes"] < r["db_file_bytes"] / 2
+    assert r["orientation"] == "portrait"
+    # the XRCpuImage entry (sensor landscape → portrait) decides as the pipeline on every photo
+    cpu = [f for f in r["frames"] if f["phase"] == "cpuimage"]
+    assert len(cpu) == 10 and all(f["reason"] != "error" for f in cpu)
+    # one Debug.LogError, naming the file, for the missing model; nothing else logged
+    assert len(r["errors_logged"]) == 1 and "model.onnx" in r["errors_logged"][0]
+    errs = [f for f in r["frames"] if f["reason"] == "error"]
+    assert {f["error"].split(":")[0] for f in errs} == {"texture", "apr"}
+
+
+@pytest.mark.usefixtures("tools")
+def test_app_fox_paper(fox_bundle):
+    d, fox = fox_bundle
+    r = simulate_app(str(d / "b"), str(d / "gt.txt"), fox, "paper", "all", nocand=30, rounds=1)
+    assert r["decisions_equal_pipeline"] == 1.0
+    assert all(v["recovered"] == v["injected"] >= 1 for v in r["faults"].values()) and r["wedged"] is False
+    assert r["max_concurrent_sift"] <= 1 and r["live_mats_end"] == 0
+    assert r["live_mats_max"]["10"] == r["live_mats_max"]["30"]
+    assert r["anchor_error_cm"] <= 0.5 and r["rgba_apr_input_max_abs_diff"] == 0 and r["rgba_feature_image_equal"]
+
+
+@pytest.fixture(scope="module")
+def synth_bundle(tmp_path_factory, tools):
+    d = tmp_path_factory.mktemp("synthapp")
+    root = make_7scenes(d / "s", n=6)
+    pack_dataset(load_dataset(root), d / "s.ksdb", PackOptions(d_th=0.5, gamma=12, progress=False))
+    write_poses(d / "gt.txt", load_dataset(root, split="test").poses)
+    model = make_pose_onnx(d / "m.onnx", [0, 0, 0, 1, 0, 0, 0], size=(48, 64))
+    assert export_main(["unity", "--model", str(model), "--db", str(d / "s.ksdb"), "--out", str(d / "b")]) == 0
+    return d, root
+
+
+def test_app_android_streaming_assets(synth_bundle):
+    """Android: StreamingAssets inside the APK — the manifest through UnityWebRequest, the database
+    extracted once to persistentDataPath and checked against the manifest's digest; desktop reads files."""
+    d, root = synth_bundle
+    a = simulate_app(str(d / "b"), str(d / "gt.txt"), str(root), "fast", "", platform="android", rounds=1)
+    assert a["web_requests"] >= 3 and a["load_errors"] == [] and a["decisions_equal_pipeline"] == 1.0
+    s = simulate_app(str(d / "b"), str(d / "gt.txt"), str(root), "fast", "", rounds=1, compare=False)
+    assert s["web_requests"] == 0 and s["frames_completed"] == a["frames_completed"]
+
+
+def test_app_load_failure_is_one_error_naming_the_file(synth_bundle, tmp_path):
+    d, root = synth_bundle
+    b = tmp_path / "b"
+    shutil.copytree(d / "b", b)
+    db = next(b.glob("Assets/StreamingAssets/KSAPR/*/database.ksdb"))
+    db.write_bytes(db.read_bytes()[:1000])  # truncated
+    from ksapr.errors import BundleError
+
+    with pytest.raises(BundleError, match=r"cannot load .*database.ksdb"):
+        simulate_app(str(b), str(d / "gt.txt"), str(root), "fast", "", rounds=1, compare=False)
+
+
+def test_app_runs_against_the_opencv_for_unity_3_0_4_layout(synth_bundle):
+    d, root = synth_bundle
+    r = simulate_app(
+        str(d / "b"), str(d / "gt.txt"), str(root), "fast", "texture,verify_exception", layout="3.0.4", rounds=1
+    )
+    assert r["layout"] == "3.0.4" and r["decisions_equal_pipeline"] == 1.0 and r["wedged"] is False
+    assert r["live_mats_end"] == 0
+
+
+def _run_cs(tmp_path, main: Path, args, defines=()):
+    from ksapr.unity_bridge import simulate as sim
+
+    tools = sim._tools()
+    libdir = sim.build_shim(tools)
+    srcs = [main, SIM / "OpenCVForUnityShim.cs", SIM / "UnitySim.cs"] + [
+        TEMPLATES / n for n in ("KsAprDatabase.cs", "KsAprRetrieval.cs", "KsAprPipeline.cs")
+    ]
+    exe = sim.compile_cs(tools, srcs, list(defines), "test-" + main.stem)
+    env = {"LD_LIBRARY_PATH": str(libdir), "PATH": "/usr/bin:/bin"}
+    return subprocess.run([shutil.which("mono"), str(exe), *map(str, args)], capture_output=True, text=True, env=env)
+
+
+def test_shim_follows_the_vendor(tmp_path, tools):
+    """get/put type checks throw; MatOfKeyPoint is N×1 7-channel; knnMatch rows are native N×1
+    CV_32FC4 MatOfDMatch (the vendor's ratio-test idiom sees them); a disposed Mat throws;
+    Texture2DToMat flips as the vendor's default; the live-Mat counter returns to its baseline."""
+    r = _run_cs(tmp_path, HERE / "unity_stubs" / "ShimCheck.cs", [])
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "ok", r.stdout
+
+
+def test_database_on_disk_reader(synth_bundle, tmp_path, tools):
+    """Open(Stream) reads what Load(bytes) reads, holds header + poses + index + at most the cache,
+    and finds a corrupt blob at its first use (not at open)."""
+    d, _ = synth_bundle
+    db = d / "s.ksdb"
+    r = _run_cs(tmp_path, HERE / "unity_stubs" / "DbOpenCheck.cs", [db, 20000])
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = json.loads(r.stdout)
+    assert out["same"] is True and out["resident"] <= out["index"] + 20000 and out["resident"] < out["file"] / 4
+    bad = bytearray(db.read_bytes())
+    bad[len(bad) // 2] ^= 0xFF  # inside the blobs (images / features), not the index
+    (tmp_path / "bad.ksdb").write_bytes(bytes(bad))
+    r = _run_cs(tmp_path, HERE / "unity_stubs" / "DbOpenCheck.cs", [tmp_path / "bad.ksdb", 20000])
+    out = json.loads(r.stdout)
+    assert out["opened"] is True and "checksum" in out["first_use_error"]
