@@ -53,7 +53,12 @@ def compile_app(bundle: Path, layout: str = "3.0.2") -> tuple[Path, Path]:
         raise BundleError(f"unknown OpenCV for Unity layout {layout!r}; one of {sorted(LAYOUTS)}")
     tools = sim._tools()
     libdir = sim.build_shim(tools)
-    cs = [sim.SIM / "KsAprAppSim.cs", sim.SIM / "OpenCVForUnityShim.cs", sim.SIM / "UnitySim.cs", *bundle_scripts(bundle)]
+    cs = [
+        sim.SIM / "KsAprAppSim.cs",
+        sim.SIM / "OpenCVForUnityShim.cs",
+        sim.SIM / "UnitySim.cs",
+        *bundle_scripts(bundle),
+    ]
     defines = ["-define:UNITY_5_3_OR_NEWER", *LAYOUTS[layout]]
     exe = sim.compile_cs(tools, cs, defines, "app")
     return libdir, exe
@@ -92,7 +97,9 @@ def simulate_app(
         raise BundleError(f"--mode must be paper or fast, got {mode!r}")
     if platform not in ("desktop", "android"):
         raise BundleError(f"platform must be desktop or android, got {platform!r}")
-    kinds = FAULTS if faults == "all" else tuple(f for f in (faults.split(",") if isinstance(faults, str) else faults) if f)
+    kinds = (
+        FAULTS if faults == "all" else tuple(f for f in (faults.split(",") if isinstance(faults, str) else faults) if f)
+    )
     bad = sorted(set(kinds) - set(FAULTS))
     if bad:
         raise BundleError(f"--faults: unknown kind(s) {bad}; use 'all' or a comma list of {', '.join(FAULTS)}")

@@ -100,7 +100,9 @@ def compile_cs(tools: dict, cs: list, defines: list, prefix: str) -> Path:
         CACHE.mkdir(parents=True, exist_ok=True)
         tmp = exe.with_name(f".{exe.name}.{os.getpid()}")
         r = subprocess.run(
-            [tools["mcs"], "-nologo", "-optimize+", *defines, f"-out:{tmp}", *map(str, cs)], capture_output=True, text=True
+            [tools["mcs"], "-nologo", "-optimize+", *defines, f"-out:{tmp}", *map(str, cs)],
+            capture_output=True,
+            text=True,
         )
         if r.returncode != 0:
             raise BundleError(
