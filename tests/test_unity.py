@@ -6,10 +6,9 @@ import sys
 
 import numpy as np
 import pytest
-
-from ksapr import __version__
 from synth import export_random_posenet, make_7scenes, make_pose_onnx
 
+from ksapr import __version__
 from ksapr.datasets import load_dataset
 from ksapr.errors import BundleError
 from ksapr.export.dbpack import PackOptions, pack_dataset
