@@ -411,7 +411,7 @@ VERIFY_CASES = {
     "no_scene": lambda b: _edit(b, lambda m: {k: v for k, v in m.items() if k != "scene"}),
     "not_json": lambda b: _edit(b, lambda m: "{not json"),
     "params_tampered": lambda b: _edit(b, lambda m: {**m, "params": {**m["params"], "gamma": 99}}),
-    "script_tampered": lambda b: (b / "Assets/KSAPR/Scripts/KsAprRetrieval.cs").write_text("// x"),
+    "script_tampered": lambda b: (next(b.glob("Packages/*/Runtime")) / "KsAprRetrieval.cs").write_text("// x"),
     "files_entry_not_object": lambda b: _edit(b, lambda m: {**m, "files": {k: 5 for k in m["files"]}}),
     "symlinked_file": lambda b: (lambda p: (p.unlink(), p.symlink_to("/etc/hostname")))(b / "README.md"),
 }  # fmt: skip

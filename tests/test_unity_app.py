@@ -122,21 +122,36 @@ def test_app_android_streaming_assets(synth_bundle):
     extracted once to persistentDataPath and checked against the manifest's digest; desktop reads files."""
     d, root = synth_bundle
     a = simulate_app(str(d / "b"), str(d / "gt.txt"), str(root), "fast", "", platform="android", rounds=1)
-    assert a["web_requests"] >= 3 and a["load_errors"] == [] and a["decisions_equal_pipeline"] == 1.0
+    # two components start (the streaming run, the XRCpuImage run): manifest twice, the database extracted once
+    assert a["web_requests"] == 3 and a["load_errors"] == [] and a["decisions_equal_pipeline"] == 1.0
     s = simulate_app(str(d / "b"), str(d / "gt.txt"), str(root), "fast", "", rounds=1, compare=False)
     assert s["web_requests"] == 0 and s["frames_completed"] == a["frames_completed"]
 
 
-def test_app_load_failure_is_one_error_naming_the_file(synth_bundle, tmp_path):
+@pytest.mark.parametrize(
+    "platform,damage,why",
+    [("desktop", "truncate", "the database is unusable"), ("android", "truncate", "extracted copy has SHA-256"),
+     ("android", "flip", "extracted copy has SHA-256")],
+)  # fmt: skip
+def test_app_load_failure_is_one_error_naming_the_file(synth_bundle, tmp_path, platform, damage, why):
+    from ksapr.errors import BundleError
+
     d, root = synth_bundle
     b = tmp_path / "b"
     shutil.copytree(d / "b", b)
     db = next(b.glob("Assets/StreamingAssets/KSAPR/*/database.ksdb"))
-    db.write_bytes(db.read_bytes()[:1000])  # truncated
-    from ksapr.errors import BundleError
-
-    with pytest.raises(BundleError, match=r"cannot load .*database.ksdb"):
-        simulate_app(str(b), str(d / "gt.txt"), str(root), "fast", "", rounds=1, compare=False)
+    data = bytearray(db.read_bytes())
+    if damage == "truncate":
+        data = data[:1000]
+    else:
+        data[len(data) // 2] ^= 1
+    db.write_bytes(bytes(data))
+    with pytest.raises(BundleError) as e:
+        simulate_app(str(b), str(d / "gt.txt"), str(root), "fast", "", platform=platform, rounds=1, compare=False)
+    msg = str(e.value)
+    assert "cannot load " in msg and "database.ksdb" in msg and why in msg and msg.count("KS-APR: cannot load") == 1, (
+        msg
+    )
 
 
 def test_app_runs_against_the_opencv_for_unity_3_0_4_layout(synth_bundle):
