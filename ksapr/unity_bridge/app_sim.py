@@ -153,6 +153,7 @@ def simulate_app(
     report["wedged"] = bool(
         any(v["recovered"] < v["injected"] for v in report["faults"].values())
         or raw["pending_tasks_before_destroy"] != 0
+        or not raw["normal_run_finished"]
         or not near
     )
     report["max_concurrent_sift"] = max((x["max_concurrent_sift"] for x in runs), default=None)

@@ -123,7 +123,7 @@ static class KsAprAppSim
     }
 
     /// Submit f (or the given texture) once the component is idle; tick until its result arrives.
-    static FrameResult RunOne(KsAprLocalizer loc, Frame f, Texture2D tex = null, int maxTicks = 200000)
+    static FrameResult RunOne(KsAprLocalizer loc, Frame f, Texture2D tex = null, int maxTicks = 20000)
     {
         for (int t = 0; loc.Busy && t < maxTicks; t++) Tick(loc);
         last = null;
@@ -218,7 +218,8 @@ static class KsAprAppSim
         int frameTicks = int.Parse(Arg("frame-ticks", "4"));
         int k = 0, safety = 0;
         var pending = new Queue<Frame>(attempts);
-        while (pending.Count > 0 && safety++ < 1000000)
+        int stall = 0;  // ticks since the last accepted frame: a wedged component ends the run, not the harness
+        while (pending.Count > 0 && safety++ < 1000000 && stall < 20000)
         {
             for (int t = 0; t < frameTicks; t++) Tick(loc);
             Frame f = pending.Peek();
@@ -228,15 +229,18 @@ static class KsAprAppSim
             if (!loc.TrySubmit(f.Tex, f.Name))  // dropped (offered again later); the camera moves on unperturbed
             {
                 dropped++;
+                stall += frameTicks;
                 current = (Frame)keep[0]; captureSession = (Matrix4x4)keep[1]; captureTime = (double)keep[2];
                 MoveCamera();
                 continue;
             }
             pending.Dequeue();
+            stall = 0;
             k++;
         }
-        while (loc.Busy) Tick(loc);
+        for (int t = 0; loc.Busy && t < 20000; t++) Tick(loc);
         completedOk = done.Count;
+        outp.Append("\"normal_run_finished\":" + (pending.Count == 0 && !loc.Busy ? "true" : "false") + ",");
 
         phaseNow = "texture";
         if (faults.Contains("texture"))
@@ -314,7 +318,7 @@ static class KsAprAppSim
                 int resultsBefore = done.Count;
                 Capture(frames[4]);
                 bool sub = dl.TrySubmit(frames[4].Tex, frames[4].Name);
-                for (int t = 0; sub && dl.State != state && dl.Busy && t < 100000; t++) Tick(dl);
+                for (int t = 0; sub && dl.State != state && dl.Busy && t < 20000; t++) Tick(dl);
                 bool inFlight = dl.State == state;
                 var w = Stopwatch.StartNew();
                 Invoke(dl, "OnDestroy");
@@ -343,9 +347,9 @@ static class KsAprAppSim
                     var b = new byte[s.total() * 4];
                     s.get(0, 0, b);
                     var img = new XRCpuImage(b, s.cols(), s.rows(), simClock.Elapsed.TotalSeconds);
-                    for (int t = 0; cl.Busy && t < 200000; t++) Tick(cl);
+                    for (int t = 0; cl.Busy && t < 20000; t++) Tick(cl);
                     last = null; Capture(f);
-                    if (cl.TrySubmit(img, f.Name)) for (int t = 0; last == null && t < 200000; t++) Tick(cl);
+                    if (cl.TrySubmit(img, f.Name)) for (int t = 0; last == null && t < 20000; t++) Tick(cl);
                     img.Dispose();
                 }
             }
