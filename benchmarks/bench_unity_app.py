@@ -12,8 +12,10 @@ N(0, 0.02) per axis after the first round, then runs the fast-mode harness on it
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -43,7 +45,7 @@ def main(argv=None) -> int:
     q = [int(i) for k, i in enumerate(order) if k % 5 == 0]
     t = [int(i) for k, i in enumerate(order) if k % 5 != 0]
     out: dict = {"runs": []}
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory() as d, contextlib.redirect_stdout(sys.stderr):  # the exports' chatter
         d = Path(d)
         write_poses(d / "train.txt", ds.poses.subset(t))
         write_poses(d / "gt.txt", ds.poses.subset(q))
