@@ -46,7 +46,6 @@ namespace OpenCVForUnity.CoreModule
         [DllImport(L)] public static extern int ks_sift_detect_and_compute(IntPtr s, IntPtr img, IntPtr mask, IntPtr kp, IntPtr desc);
         [DllImport(L)] public static extern IntPtr ks_matcher_create(int type);
         [DllImport(L)] public static extern void ks_matcher_free(IntPtr m);
-        [DllImport(L)] public static extern int ks_knn_match(IntPtr m, IntPtr q, IntPtr t, int k, int[] count, int[] qi, int[] ti, int[] ii, float[] d);
         [DllImport(L)] public static extern int ks_knn_match_mats(IntPtr m, IntPtr q, IntPtr t, int k, IntPtr[] rows, int cap);
         [DllImport(L)] public static extern int ks_mat_create(IntPtr m, int rows, int cols, int type);
         [DllImport(L)] public static extern int ks_mat_copy_to(IntPtr s, IntPtr d);

@@ -130,19 +130,4 @@ int ks_knn_match_mats(void* m, void* q, void* t, int k, void** out, int cap) {
     return (int)res.size();
     KS_CATCH(-1)
 }
-// knnMatch; results as flat arrays: for query row i, `k` entries (count[i] of them valid).
-int ks_knn_match(void* m, void* q, void* t, int k, int* count, int* qidx, int* tidx, int* imgidx, float* dist) {
-    KS_TRY
-    std::vector<std::vector<cv::DMatch>> out;
-    static_cast<Matcher*>(m)->p->knnMatch(*static_cast<cv::Mat*>(q), *static_cast<cv::Mat*>(t), out, k);
-    for (size_t i = 0; i < out.size(); i++) {
-        count[i] = (int)out[i].size();
-        for (size_t j = 0; j < out[i].size() && (int)j < k; j++) {
-            size_t a = i * k + j;
-            qidx[a] = out[i][j].queryIdx; tidx[a] = out[i][j].trainIdx; imgidx[a] = out[i][j].imgIdx; dist[a] = out[i][j].distance;
-        }
-    }
-    return (int)out.size();
-    KS_CATCH(-1)
-}
 }
