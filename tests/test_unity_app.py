@@ -74,6 +74,8 @@ def test_app_fox_fast_must_show(fox_fast):
     assert r["max_concurrent_sift"] <= 1
     runs = {x["frames"]: x for x in r["no_candidate_runs"]}
     assert set(runs) == {100, 300} and runs[300]["deferred"] > 0  # the policy was exercised: frames deferred
+    # steady state: no native Mat and no tensor allocated per frame (pooled), over 400 frames
+    assert all(x["mat_allocs"] == 0 and x["tensor_allocs"] == 0 for x in runs.values())
     assert r["live_mats_max"]["100"] == r["live_mats_max"]["300"] > 0
     assert r["live_mats_end"] == 0 and r["mats_finalized_undisposed"] == 0
     assert r["live_tensors_end"] == 0 and r["live_workers_end"] == 0
@@ -103,6 +105,7 @@ def test_app_fox_paper(fox_bundle):
     assert all(v["recovered"] == v["injected"] >= 1 for v in r["faults"].values()) and r["wedged"] is False
     assert r["max_concurrent_sift"] <= 1 and r["live_mats_end"] == 0
     assert r["live_mats_max"]["10"] == r["live_mats_max"]["30"]
+    assert all(x["mat_allocs"] == 0 and x["tensor_allocs"] == 0 for x in r["no_candidate_runs"])
     assert r["anchor_error_cm"] <= 0.5 and r["rgba_apr_input_max_abs_diff"] == 0 and r["rgba_feature_image_equal"]
 
 

@@ -158,6 +158,7 @@ def simulate_app(
     )
     report["max_concurrent_sift"] = max((x["max_concurrent_sift"] for x in runs), default=None)
     report["live_mats_max"] = {str(x["frames"]): x["live_mats_max"] for x in runs}
+    report["mat_allocs_per_frame"] = {str(x["frames"]): x["mat_allocs"] / x["frames"] for x in runs}  # steady state: 0
     report["no_candidate_runs"] = runs
     for k in ("live_mats_end", "mats_finalized_undisposed", "live_tensors_end", "live_workers_end"):
         report[k] = raw[k]

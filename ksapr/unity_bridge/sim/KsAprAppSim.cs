@@ -274,6 +274,8 @@ static class KsAprAppSim
         {
             SimProbe.ResetSiftMax(); SimProbe.ResetLiveMatsMax();
             int nc = 0, spec0 = loc.Speculated, def0 = loc.Deferred;
+            long allocs0 = SimProbe.MatAllocs;
+            int tensors0 = SimInference.TensorsCreated;
             var w = Stopwatch.StartNew();
             for (int i = 0; i < n; i++)
             {
@@ -281,7 +283,7 @@ static class KsAprAppSim
                 if (r != null && r.Reason == "no_candidate") nc++;
             }
             runs.Add("{\"frames\":" + n + ",\"no_candidate\":" + nc + ",\"speculated\":" + (loc.Speculated - spec0) + ",\"deferred\":" + (loc.Deferred - def0) + ",\"max_concurrent_sift\":" + SimProbe.SiftMaxConcurrent
-                + ",\"live_mats_max\":" + (SimProbe.LiveMatsMax - matsBaseline) + ",\"ms\":" + D(w.Elapsed.TotalMilliseconds) + "}");
+                + ",\"live_mats_max\":" + (SimProbe.LiveMatsMax - matsBaseline) + ",\"mat_allocs\":" + (SimProbe.MatAllocs - allocs0) + ",\"tensor_allocs\":" + (SimInference.TensorsCreated - tensors0) + ",\"ms\":" + D(w.Elapsed.TotalMilliseconds) + "}");
             if (n == nocand)
             {
                 Count(injected, "no_candidate_run");
@@ -335,8 +337,11 @@ static class KsAprAppSim
         if (Arg("cpuimage", "1") == "1")
         {
             var cl = NewLocalizer("cpuimage");
-            int code = KsAprLocalizer.RotateCode(cl.Orientation);
-            int inverse = code < 0 ? -1 : code == Core.ROTATE_180 ? Core.ROTATE_180 : 2 - code;  // 90 cw ↔ 90 ccw
+            // The sensor image, made independently of the component: the phone held in the APR's orientation
+            // sees the scene upright; the sensor (landscape) image is the upright one turned back.
+            var sensorFromUpright = new Dictionary<string, int> { { "landscape_left", -1 }, { "portrait", Core.ROTATE_90_COUNTERCLOCKWISE },
+                { "landscape_right", Core.ROTATE_180 }, { "portrait_upside_down", Core.ROTATE_90_CLOCKWISE } };
+            int inverse = sensorFromUpright[cl.Orientation];
             foreach (var f in frames)
             {
                 using (var up = new Mat(f.H, f.W, CvType.CV_8UC4))

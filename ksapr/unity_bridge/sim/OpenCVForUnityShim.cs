@@ -55,6 +55,7 @@ namespace OpenCVForUnity.CoreModule
         [DllImport(L)] public static extern int ks_flip(IntPtr s, IntPtr d, int code);
         [DllImport(L)] public static extern int ks_rotate(IntPtr s, IntPtr d, int code);
         [DllImport(L)] public static extern long ks_live_mats();
+        [DllImport(L)] public static extern long ks_mat_allocs();
         [DllImport(L)] public static extern long ks_live_mats_max();
         [DllImport(L)] public static extern void ks_live_mats_reset_max();
         [DllImport(L)] public static extern int ks_sift_max_concurrent();
@@ -85,6 +86,7 @@ namespace OpenCVForUnity.CoreModule
     {
         public static long LiveMats { get { return Native.ks_live_mats(); } }
         public static long LiveMatsMax { get { return Native.ks_live_mats_max(); } }
+        public static long MatAllocs { get { return Native.ks_mat_allocs(); } }
         public static void ResetLiveMatsMax() { Native.ks_live_mats_reset_max(); }
         public static int SiftMaxConcurrent { get { return Native.ks_sift_max_concurrent(); } }
         public static void ResetSiftMax() { Native.ks_sift_reset_max(); }

@@ -327,7 +327,7 @@ namespace Unity.InferenceEngine
         public static long Tick;
         public static int DumpInputs;
         public static readonly List<float[]> Inputs = new List<float[]>();
-        public static int LiveTensors, LiveWorkers;
+        public static int LiveTensors, LiveWorkers, TensorsCreated;
     }
 
     public class ModelAsset : UnityEngine.Object { }
@@ -346,7 +346,7 @@ namespace Unity.InferenceEngine
     public class Tensor : IDisposable
     {
         bool disposed;
-        protected Tensor() { System.Threading.Interlocked.Increment(ref SimInference.LiveTensors); }
+        protected Tensor() { System.Threading.Interlocked.Increment(ref SimInference.LiveTensors); System.Threading.Interlocked.Increment(ref SimInference.TensorsCreated); }
         public void Dispose() { if (!disposed) { disposed = true; System.Threading.Interlocked.Decrement(ref SimInference.LiveTensors); } }
         protected void Check() { if (disposed) throw new ObjectDisposedException("Tensor"); }
     }

@@ -22,14 +22,16 @@ const char* ks_last_error() { return g_err.c_str(); }
 // Live native Mat headers (every Mat the C# side holds: ks_mat_* allocate, ks_mat_free releases), and
 // query-SIFT concurrency (calls inside detectAndCompute at once, and the maximum seen): the simulator's
 // leak and pile-up probes.
-static std::atomic<long> g_live_mats{0}, g_live_max{0};
+static std::atomic<long> g_live_mats{0}, g_live_max{0}, g_allocs{0};
 static std::atomic<int> g_sift_active{0}, g_sift_max{0};
 static cv::Mat* track(cv::Mat* m) {
+    ++g_allocs;
     long n = ++g_live_mats, mx = g_live_max.load();
     while (n > mx && !g_live_max.compare_exchange_weak(mx, n)) {}
     return m;
 }
 long ks_live_mats() { return g_live_mats.load(); }
+long ks_mat_allocs() { return g_allocs.load(); }  // Mats ever created (headers the C# side holds)
 long ks_live_mats_max() { return g_live_max.load(); }
 void ks_live_mats_reset_max() { g_live_max.store(g_live_mats.load()); }
 int ks_sift_max_concurrent() { return g_sift_max.load(); }

@@ -156,6 +156,9 @@ namespace KsApr
         readonly Mat qGray = new Mat(), qSmall = new Mat(), qCrop = new Mat(), qDesc = new Mat(), qMask = new Mat(), dbMask = new Mat();
         readonly MatOfKeyPoint qKp = new MatOfKeyPoint();
         readonly List<MatOfDMatch> knn = new List<MatOfDMatch>();
+        Mat aRoi, qRoi;                       // ROI headers into aScaled / qSmall, rebuilt only if those reallocate
+        long aRoiAt, qRoiAt;
+        Rect aRoiRect, qRoiRect;
         bool disposed;
 
         public KsAprPipeline(KsAprDatabase db, KsAprConfig cfg, string mode)
@@ -203,7 +206,7 @@ namespace KsApr
                 int nw = Math.Max(tw, (int)Math.Round(w * s, MidpointRounding.ToEven)), nh = Math.Max(th, (int)Math.Round(h * s, MidpointRounding.ToEven));
                 Imgproc.resize(color, aScaled, new Size(nw, nh), 0, 0, s < 1 ? Imgproc.INTER_AREA : Imgproc.INTER_LINEAR);
                 int y0 = (int)Math.Round((nh - th) / 2.0, MidpointRounding.ToEven), x0 = (int)Math.Round((nw - tw) / 2.0, MidpointRounding.ToEven);
-                using (var roi = new Mat(aScaled, new Rect(x0, y0, tw, th))) roi.copyTo(aImg);
+                Roi(ref aRoi, ref aRoiAt, ref aRoiRect, aScaled, new Rect(x0, y0, tw, th)).copyTo(aImg);
             }
             if (aPx.Length != th * tw * 3) aPx = new byte[th * tw * 3];
             var px = aPx;
@@ -252,12 +255,22 @@ namespace KsApr
             if (code < 0) color.copyTo(qGray); else Imgproc.cvtColor(color, qGray, code);
             Imgproc.resize(qGray, qSmall, new Size(Cfg.FeatResize, Cfg.FeatResize), 0, 0, Imgproc.INTER_AREA);
             int o = (Cfg.FeatResize - Cfg.FeatCrop) / 2;
-            using (var roi = new Mat(qSmall, new Rect(o, o, Cfg.FeatCrop, Cfg.FeatCrop))) roi.copyTo(qCrop);
+            Roi(ref qRoi, ref qRoiAt, ref qRoiRect, qSmall, new Rect(o, o, Cfg.FeatCrop, Cfg.FeatCrop)).copyTo(qCrop);
             preprocessMs = Ms(w);
             w.Restart();
             querySift.detectAndCompute(qCrop, qMask, qKp, qDesc);
             siftMs = Ms(w);
             return qDesc;
+        }
+
+        /// A pooled ROI header of ``src``: reused while ``src`` keeps its buffer and the rectangle is the same.
+        static Mat Roi(ref Mat roi, ref long at, ref Rect rect, Mat src, Rect r)
+        {
+            long a = src.dataAddr();
+            if (roi != null && at == a && rect.x == r.x && rect.y == r.y && rect.width == r.width && rect.height == r.height) return roi;
+            if (roi != null) roi.Dispose();
+            roi = new Mat(src, r); at = a; rect = r;
+            return roi;
         }
 
         /// The last feature image QueryFeaturesPooled computed (pipeline-owned; for the simulator's checks).
@@ -394,7 +407,7 @@ namespace KsApr
             disposed = true;
             foreach (var m in dbDescCache.Values) m.Dispose();
             dbDescCache.Clear();
-            foreach (var m in new Mat[] { aC3, aImg, aScaled, qGray, qSmall, qCrop, qDesc, qMask, dbMask, qKp }) m.Dispose();
+            foreach (var m in new Mat[] { aRoi, qRoi, aC3, aImg, aScaled, qGray, qSmall, qCrop, qDesc, qMask, dbMask, qKp }) if (m != null) m.Dispose();
             querySift.Dispose(); dbSift.Dispose(); matcher.Dispose();
         }
     }
