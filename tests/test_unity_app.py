@@ -197,6 +197,8 @@ def test_database_on_disk_reader(synth_bundle, tmp_path, tools):
     assert r.returncode == 0, r.stdout + r.stderr
     out = json.loads(r.stdout)
     assert out["same"] is True and out["resident"] <= out["index"] + 20000 and out["resident"] < out["file"] / 4
+    n = out["count"]  # poses (28 B) and the blob index (image offsets 8, CRCs 4, feature offsets 4, CRCs 4) at open
+    assert out["index_at_open"] >= 28 * n + 20 * n
     bad = bytearray(db.read_bytes())
     bad[len(bad) // 2] ^= 0xFF  # inside the blobs (images / features), not the index
     (tmp_path / "bad.ksdb").write_bytes(bytes(bad))

@@ -14,6 +14,7 @@ static class DbOpenCheck
         KsAprDatabase disk;
         try { disk = KsAprDatabase.Open(new FileStream(a[0], FileMode.Open, FileAccess.Read), cache); }
         catch (KsAprFormatException e) { Console.WriteLine("{\"opened\": false, \"error\": \"" + e.Kind + "\"}"); return 0; }
+        long atOpen = disk.IndexBytes;  // header + poses + index, read (and checked) by Open itself
         string err = "";
         bool same = true;
         long peak = 0;
@@ -30,7 +31,7 @@ static class DbOpenCheck
         }
         catch (KsAprFormatException e) { err = e.Kind + ": " + e.Message; same = false; }
         Console.WriteLine("{\"opened\": true, \"same\": " + (same ? "true" : "false") + ", \"first_use_error\": \"" + err.Replace("\"", "'")
-            + "\", \"resident\": " + Math.Max(peak, disk.ResidentBytes) + ", \"index\": " + disk.IndexBytes + ", \"file\": " + new FileInfo(a[0]).Length + "}");
+            + "\", \"resident\": " + Math.Max(peak, disk.ResidentBytes) + ", \"index\": " + disk.IndexBytes + ", \"index_at_open\": " + atOpen + ", \"count\": " + disk.Count + ", \"file\": " + new FileInfo(a[0]).Length + "}");
         disk.Dispose();
         return 0;
     }
