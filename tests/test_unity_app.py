@@ -17,7 +17,7 @@ from ksapr.datasets import load_dataset
 from ksapr.export.cli import main as export_main
 from ksapr.export.dbpack import PackOptions, pack_dataset
 from ksapr.posefile import write_poses
-from ksapr.unity_bridge.app_sim import FAULTS, simulate_app
+from ksapr.unity_bridge.app_sim import FAULTS, LAYOUTS, simulate_app
 
 HERE = Path(__file__).parent
 SIM = HERE.parent / "ksapr" / "unity_bridge" / "sim"
@@ -88,9 +88,10 @@ def test_app_fox_fast_must_show(fox_fast):
     assert r["db_index_bytes"] <= 4096 + 100 * r["db_images"]  # header + poses + index, not the blobs
     assert r["db_resident_bytes"] < r["db_file_bytes"] / 2
     assert r["orientation"] == "portrait"
-    # the XRCpuImage entry (sensor landscape → portrait) decides as the pipeline on every photo
+    # the XRCpuImage entry (sensor landscape → portrait), fed by the package's sample scene script, decides
+    # as the pipeline on every photo (they are among the frames decisions_equal_pipeline compared)
     cpu = [f for f in r["frames"] if f["phase"] == "cpuimage"]
-    assert len(cpu) == 10 and all(f["reason"] != "error" for f in cpu)
+    assert len(cpu) == 10 and all(f["reason"] != "error" and not f["far"] for f in cpu)
     # one Debug.LogError, naming the file, for the missing model; nothing else logged
     assert len(r["errors_logged"]) == 1 and "model.onnx" in r["errors_logged"][0]
     errs = [f for f in r["frames"] if f["reason"] == "error"]
@@ -179,11 +180,12 @@ def _run_cs(tmp_path, main: Path, args, defines=()):
     return subprocess.run([shutil.which("mono"), str(exe), *map(str, args)], capture_output=True, text=True, env=env)
 
 
-def test_shim_follows_the_vendor(tmp_path, tools):
+@pytest.mark.parametrize("layout", ["3.0.2", "3.0.4"])
+def test_shim_follows_the_vendor(tmp_path, tools, layout):
     """get/put type checks throw; MatOfKeyPoint is N×1 7-channel; knnMatch rows are native N×1
     CV_32FC4 MatOfDMatch (the vendor's ratio-test idiom sees them); a disposed Mat throws;
     Texture2DToMat flips as the vendor's default; the live-Mat counter returns to its baseline."""
-    r = _run_cs(tmp_path, HERE / "unity_stubs" / "ShimCheck.cs", [])
+    r = _run_cs(tmp_path, HERE / "unity_stubs" / "ShimCheck.cs", [], LAYOUTS[layout])
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.strip().splitlines()[-1] == "ok", r.stdout
 

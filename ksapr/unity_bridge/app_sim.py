@@ -34,11 +34,11 @@ LAYOUTS = {"3.0.2": [], "3.0.4": ["-define:KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER"]
 
 
 def bundle_scripts(bundle: Path) -> list[Path]:
-    """The bundle's C# scripts, wherever the layout keeps them (the UPM package's Runtime/)."""
-    from ksapr.unity_bridge.bundle import SCRIPTS, scripts_dir
+    """The bundle's C# scripts (the UPM package's Runtime/) and its sample scene script (Samples~/)."""
+    from ksapr.unity_bridge.bundle import SAMPLE, SCRIPTS, scripts_dir
 
     d = scripts_dir(bundle)
-    srcs = [d / n for n in SCRIPTS]
+    srcs = [d / n for n in SCRIPTS] + [d.parent / "Samples~" / "KsAprScene" / SAMPLE]
     for s in srcs:
         if not s.is_file():
             raise BundleError(f"{bundle}: the bundle lacks {s.relative_to(bundle)}; rebuild it with this ksapr")

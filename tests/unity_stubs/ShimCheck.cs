@@ -4,8 +4,13 @@
 using System;
 using System.Collections.Generic;
 using OpenCVForUnity.CoreModule;
+#if KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER
+using OpenCVForUnity.FeaturesModule;
+using MatUtils = OpenCVForUnity.UnityIntegration.OpenCVMatUnityUtils;
+#else
 using OpenCVForUnity.Features2dModule;
-using OpenCVForUnity.UnityIntegration;
+using MatUtils = OpenCVForUnity.UnityIntegration.OpenCVMatUtils;
+#endif
 using UnityEngine;
 
 static class ShimCheck
@@ -71,14 +76,14 @@ static class ShimCheck
         tex.LoadRawTextureData(raw);
         using (var m = new Mat(2, 3, CvType.CV_8UC4))
         {
-            OpenCVMatUtils.Texture2DToMat(tex, m);
+            MatUtils.Texture2DToMat(tex, m);
             var top = new byte[12];
             m.get(0, 0, top);
             Check(top[0] == 12, "row 0 of the Mat is the texture's last (top) row");
             using (var wrong = new Mat(3, 3, CvType.CV_8UC4))
-                Expect<ArgumentException>(() => OpenCVMatUtils.Texture2DToMat(tex, wrong), "size mismatch");
+                Expect<ArgumentException>(() => MatUtils.Texture2DToMat(tex, wrong), "size mismatch");
             tex.isReadable = false;
-            Expect<UnityException>(() => OpenCVMatUtils.Texture2DToMat(tex, m), "a texture that is not readable");
+            Expect<UnityException>(() => MatUtils.Texture2DToMat(tex, m), "a texture that is not readable");
         }
         Leak();
         GC.Collect(); GC.WaitForPendingFinalizers();

@@ -105,8 +105,9 @@ static class KsAprAppSim
     {
         last = r;
         phase = phaseNow;
+        string name = phase == "cpuimage" && current != null ? current.Name : r.Name;  // the sample names frames frameN
         var sb = new StringBuilder("{");
-        sb.Append("\"phase\":" + J(phase) + ",\"far\":" + (current != null && current.Far ? "true" : "false") + ",\"name\":" + J(r.Name) + ",\"keyframe\":" + (r.Keyframe ? "true" : "false") + ",\"reason\":" + J(r.Reason));
+        sb.Append("\"phase\":" + J(phase) + ",\"far\":" + (current != null && current.Far ? "true" : "false") + ",\"name\":" + J(name) + ",\"keyframe\":" + (r.Keyframe ? "true" : "false") + ",\"reason\":" + J(r.Reason));
         sb.Append(",\"matches\":" + (r.Matches < 0 ? "null" : r.Matches.ToString()) + ",\"db_index\":" + r.DbIndex + ",\"error\":" + J(r.Error));
         sb.Append(",\"ms\":{" + string.Join(",", r.Ms.Select(kv => J(kv.Key) + ":" + D(kv.Value))) + "}}");
         lock (done) done.Add(sb.ToString());
@@ -332,11 +333,15 @@ static class KsAprAppSim
                     Count(recovered, "destroy_in_flight");
             }
 
-        // 5. The AR Foundation entry: XRCpuImage in the sensor's landscape orientation.
+        // 5. The AR Foundation entry: XRCpuImage in the sensor's landscape orientation, handed over by the
+        // package's sample scene script (KsAprSceneSample: ARCameraManager.frameReceived → TrySubmit).
         phaseNow = "cpuimage";
         if (Arg("cpuimage", "1") == "1")
         {
             var cl = NewLocalizer("cpuimage");
+            var mgr = new UnityEngine.XR.ARFoundation.ARCameraManager();
+            var sample = new KsAprSceneSample { cameraManager = mgr, localizer = cl };
+            typeof(KsAprSceneSample).GetMethod("OnEnable", BindingFlags.Instance | BindingFlags.NonPublic).Invoke(sample, null);
             // The sensor image, made independently of the component: the phone held in the APR's orientation
             // sees the scene upright; the sensor (landscape) image is the upright one turned back.
             var sensorFromUpright = new Dictionary<string, int> { { "landscape_left", -1 }, { "portrait", Core.ROTATE_90_COUNTERCLOCKWISE },
@@ -354,7 +359,9 @@ static class KsAprAppSim
                     var img = new XRCpuImage(b, s.cols(), s.rows(), simClock.Elapsed.TotalSeconds);
                     for (int t = 0; cl.Busy && t < 20000; t++) Tick(cl);
                     last = null; Capture(f);
-                    if (cl.TrySubmit(img, f.Name)) for (int t = 0; last == null && t < 20000; t++) Tick(cl);
+                    mgr.Latest = img;
+                    mgr.Raise();  // the sample submits the camera's latest CPU image
+                    if (cl.Busy) for (int t = 0; last == null && t < 20000; t++) Tick(cl);
                     img.Dispose();
                 }
             }
