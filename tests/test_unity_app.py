@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +56,7 @@ def fox_bundle(shared_data, tmp_path_factory, tools):
 def fox_fast(fox_bundle):
     """The must-show command, exactly as spelled, in fast mode."""
     d, fox = fox_bundle
-    argv = ["ksapr-export", "unity", "--simulate", str(d / "b"), "--app", "--pred", str(d / "gt.txt"), "--image-root",
+    argv = [sys.executable, "-m", "ksapr.export.cli", "unity", "--simulate", str(d / "b"), "--app", "--pred", str(d / "gt.txt"), "--image-root",
             fox, "--mode", "fast", "--faults", "all", "--json"]  # fmt: skip
     r = subprocess.run(argv, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
