@@ -70,6 +70,7 @@ def test_app_fox_fast_must_show(fox_fast):
     assert set(r["faults"]) == set(FAULTS)
     for kind, v in r["faults"].items():
         assert v["injected"] >= 1 and v["recovered"] == v["injected"], kind
+    assert r["faults"]["destroy_in_flight"]["injected"] == 3  # scheduled, verifying, and with no time to wait
     assert r["wedged"] is False
     assert r["no_candidate_all_no_candidate"] and r["no_candidate_frames"] == 400
     assert r["max_concurrent_sift"] <= 1
@@ -93,8 +94,10 @@ def test_app_fox_fast_must_show(fox_fast):
     # as the pipeline on every photo (they are among the frames decisions_equal_pipeline compared)
     cpu = [f for f in r["frames"] if f["phase"] == "cpuimage"]
     assert len(cpu) == 10 and all(f["reason"] != "error" and not f["far"] for f in cpu)
-    # one Debug.LogError, naming the file, for the missing model; nothing else logged
-    assert len(r["errors_logged"]) == 1 and "model.onnx" in r["errors_logged"][0]
+    # one Debug.LogError, naming the file, for the missing model; at most one for OnDestroy without time to
+    # wait for the query SIFT; nothing else logged
+    assert "model.onnx" in r["errors_logged"][0]
+    assert all("still running 0 ms after OnDestroy" in e for e in r["errors_logged"][1:]) and len(r["errors_logged"]) <= 2
     errs = [f for f in r["frames"] if f["reason"] == "error"]
     assert {f["error"].split(":")[0] for f in errs} == {"texture", "apr"}
 

@@ -333,6 +333,29 @@ static class KsAprAppSim
                     Count(recovered, "destroy_in_flight");
             }
 
+        // 4b. OnDestroy with no time to wait (shutdownTimeoutMs 0) while the query SIFT runs (fast mode):
+        // returns at once, logs once, frees the OpenCV objects when the task is done (never under it).
+        if (faults.Contains("destroy_in_flight") && mode == "fast")
+        {
+            var dl = NewLocalizer("destroy_in_flight");
+            dl.shutdownTimeoutMs = 0;
+            int errorsBefore = UnityEngine.Debug.Errors.Count, resultsBefore = done.Count;
+            long before = SimProbe.LiveMats;
+            Capture(frames[6 % frames.Count]);
+            bool sub = dl.TrySubmit(frames[6 % frames.Count].Tex, frames[6 % frames.Count].Name);
+            bool running = dl.PendingTasks > 0;
+            var w = Stopwatch.StartNew();
+            Invoke(dl, "OnDestroy");
+            double ms = w.Elapsed.TotalMilliseconds;
+            for (int t = 0; dl.PendingTasks > 0 && t < 20000; t++) Thread.Sleep(1);
+            Thread.Sleep(50);  // the continuation that frees the OpenCV objects
+            Count(injected, "destroy_in_flight");
+            bool logged = UnityEngine.Debug.Errors.Count == errorsBefore + (running ? 1 : 0);
+            var after = RunOne(loc, frames[7 % frames.Count]);
+            if (sub && ms < 1000 && logged && dl.PendingTasks == 0 && done.Count == resultsBefore + (after != null ? 1 : 0) && Ok(after))
+                Count(recovered, "destroy_in_flight");
+        }
+
         // 5. The AR Foundation entry: XRCpuImage in the sensor's landscape orientation, handed over by the
         // package's sample scene script (KsAprSceneSample: ARCameraManager.frameReceived → TrySubmit).
         phaseNow = "cpuimage";

@@ -27,7 +27,8 @@
 // descriptors are pooled (allocated once per frame size); knnMatch's per-row MatOfDMatch are disposed
 // every frame; stored descriptors are cached (bounded).  OnDestroy stops accepting frames, waits (at
 // most shutdownTimeoutMs) for the worker tasks, then disposes every native object; if a task is still
-// running at the deadline it leaks them with one Debug.LogError rather than free memory under it.
+// running at the deadline, one Debug.LogError, the Inference Engine objects are freed at once and the
+// OpenCV ones when the task finishes (never under it).
 //
 // Loading: StreamingAssets are plain files on desktop and iOS; on Android they are inside the APK, so
 // manifest.json is read with UnityWebRequest and database.ksdb extracted once to persistentDataPath
@@ -436,14 +437,25 @@ namespace KsApr
             if (verifying != null) tasks.Add(verifying);
             if (sift != null) tasks.Add(sift);
             bool done;
-            try { done = tasks.Count == 0 || Task.WaitAll(tasks.ToArray(), shutdownTimeoutMs); }
+            try { done = tasks.Count == 0 || Task.WaitAll(tasks.ToArray(), Math.Max(0, shutdownTimeoutMs)); }
             catch (AggregateException) { done = tasks.TrueForAll(t => t.IsCompleted); }
-            if (!done)
-            {
-                Debug.LogError("KS-APR: worker tasks still running " + shutdownTimeoutMs + " ms after OnDestroy; their native objects are left undisposed");
-                return;
-            }
-            DisposeAll();
+            // Inference Engine objects belong to the main thread and no worker task uses them: freed now.
+            if (worker != null) { worker.Dispose(); worker = null; }   // owns PeekOutput's tensor
+            if (input != null) { input.Dispose(); input = null; }
+            output = null;
+            if (done) { DisposeAll(); return; }
+            // A task outlived the wait: its OpenCV objects are freed when it finishes, never under it.
+            Debug.LogError("KS-APR: worker tasks still running " + shutdownTimeoutMs + " ms after OnDestroy; their OpenCV objects are freed when they finish");
+            var p = pipeline; var d = db; var m = new[] { rgba, siftFrame, sensor };
+            pipeline = null; db = null; rgba = siftFrame = sensor = null;
+            Task.WhenAll(tasks).ContinueWith(_ => DisposeNative(p, d, m));
+        }
+
+        static void DisposeNative(KsAprPipeline p, KsAprDatabase d, Mat[] mats)
+        {
+            foreach (var m in mats) if (m != null) m.Dispose();
+            if (p != null) p.Dispose();
+            if (d != null) d.Dispose();
         }
 
         void DisposeAll()
@@ -452,10 +464,8 @@ namespace KsApr
             State = FrameState.Idle;
             if (worker != null) { worker.Dispose(); worker = null; }   // owns PeekOutput's tensor
             if (input != null) { input.Dispose(); input = null; }
-            foreach (var m in new[] { rgba, siftFrame, sensor }) if (m != null) m.Dispose();
-            rgba = siftFrame = sensor = null;
-            if (pipeline != null) { pipeline.Dispose(); pipeline = null; }
-            if (db != null) { db.Dispose(); db = null; }
+            DisposeNative(pipeline, db, new[] { rgba, siftFrame, sensor });
+            rgba = siftFrame = sensor = null; pipeline = null; db = null;
         }
     }
 }
