@@ -97,7 +97,9 @@ def test_app_fox_fast_must_show(fox_fast):
     # one Debug.LogError, naming the file, for the missing model; at most one for OnDestroy without time to
     # wait for the query SIFT; nothing else logged
     assert "model.onnx" in r["errors_logged"][0]
-    assert all("still running 0 ms after OnDestroy" in e for e in r["errors_logged"][1:]) and len(r["errors_logged"]) <= 2
+    assert (
+        all("still running 0 ms after OnDestroy" in e for e in r["errors_logged"][1:]) and len(r["errors_logged"]) <= 2
+    )
     errs = [f for f in r["frames"] if f["reason"] == "error"]
     assert {f["error"].split(":")[0] for f in errs} == {"texture", "apr"}
 
