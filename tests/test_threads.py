@@ -9,6 +9,7 @@ import threading
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from synth import make_7scenes, make_pose_onnx
@@ -16,7 +17,7 @@ from synth import make_7scenes, make_pose_onnx
 from ksapr.datasets import load_dataset
 from ksapr.errors import KsaprError
 from ksapr.export.dbpack import PackOptions, pack_dataset
-from ksapr.posefile import write_poses
+from ksapr.posefile import PoseSet, write_poses
 from ksapr.runtime import CameraFrame, KeyframeSelector, SelectorOptions
 from ksapr.runtime.threads import (
     CoreHandoff,
@@ -144,6 +145,9 @@ def test_core_handoff_turns_itself_off_when_a_pool_thread_is_gone():
     t.start()
     tid = t.native_id
     t.join()
+    deadline = time.time() + 5  # join() returns before the OS thread is quite gone
+    while Path(f"/proc/self/task/{tid}").exists() and time.time() < deadline:
+        time.sleep(0.001)
     h = CoreHandoff([tid], threads=2)
     state = h.begin()
     h.end(state)
@@ -229,7 +233,8 @@ def test_camera_frames_decide_as_files_do(scene, tmp_path, monkeypatch):
 
 def test_no_candidate_speculation_does_not_hold_up_the_next_frame(scene, tmp_path, monkeypatch):
     """A structural check (timings belong to the benchmark): the abandoned speculation is not waited
-    for — the next frame starts its own at once, in a new thread."""
+    for, and while it runs the next frame starts none ("defer, never drop"); the abandoned one
+    finishes and its thread retires."""
     root, d, model, test = scene
     monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
     far = test.subset(range(len(test)))
@@ -238,16 +243,56 @@ def test_no_candidate_speculation_does_not_hold_up_the_next_frame(scene, tmp_pat
     opts = SelectorOptions(
         d / "s.ksdb", model=model, predictions=tmp_path / "far.txt", mode="fast", ort_threads=1, cv_threads=1
     )
+    go = threading.Event()
     with KeyframeSelector(opts) as s:
+        real = s._query_features
+        s._query_features = lambda src, tm: (go.wait(30), real(src, tm))[1]  # a SIFT that outlasts the frame
         r1 = s.process_file(root / test.names[0], test.names[0])
         first = s._last_speculation
-        r2 = s.process_file(root / test.names[1], test.names[1])
-        assert r1.reason == r2.reason == "no_candidate"
-        assert s._last_speculation is not first and first.thread is not s._last_speculation.thread
+        assert first.thread.is_alive() and first._worker.abandoned
+        r2 = s.process_file(root / test.names[1], test.names[1])  # not held up by the running SIFT
+        assert r1.reason == r2.reason == "no_candidate" and s.deferred >= 1
+        assert s._last_speculation is first  # no new speculation beside the abandoned one
+        go.set()
     deadline = time.time() + 30
     while time.time() < deadline and first.thread.is_alive():
         time.sleep(0.01)
     assert not first.thread.is_alive() and np.isfinite(r2.timings["total"])
+
+
+def _rss_kb() -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RSS is read from /proc")
+def test_300_no_candidate_frames_keep_at_most_two_speculation_threads(scene, tmp_path, monkeypatch):
+    """A near-instant APR outside the mapped area: every frame abandons its SIFT.  At most one
+    abandoned SIFT is alive, so at most 2 speculation threads exist, and memory does not grow."""
+    root, d, model, test = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    name = test.names[0]
+    far = PoseSet([name], test.t[:1] + 100.0, test.q[:1])
+    write_poses(tmp_path / "far.txt", far)
+    opts = SelectorOptions(
+        d / "s.ksdb", model=model, predictions=tmp_path / "far.txt", mode="fast", ort_threads=1, cv_threads=1
+    )
+    img = cv2.imread(str(root / name))
+    big = cv2.resize(img, (1280, 960))  # a full-resolution frame: each speculation holds a copy
+    most, rss = 0, {}
+    with KeyframeSelector(opts) as s:
+        for i in range(300):
+            r = s.process_frame(CameraFrame(name, big))
+            assert r.reason == "no_candidate"
+            most = max(most, sum(t.name == "ksapr-sift" and t.is_alive() for t in threading.enumerate()))
+            if i in (99, 299):
+                rss[i] = _rss_kb()
+        deferred = s.deferred
+    assert most <= 2, most
+    assert deferred > 0  # the bound was exercised: some frames found an abandoned SIFT still running
+    assert rss[299] - rss[99] < 64 * 1024, rss  # KiB: no pile-up of frames held by running SIFTs
 
 
 def test_schedule_option_is_checked(scene):

@@ -229,6 +229,7 @@ class KeyframeSelector:
         # Speculative query SIFT (fast, overlapped split, an ONNX APR to overlap with): warm pool threads.
         self._speculate = o.mode == Mode.FAST and self.split.overlap and isinstance(self.apr, OnnxApr)
         self._last_speculation: Speculation | None = None
+        self.deferred = 0  # fast frames whose query SIFT ran after the APR (an abandoned one still ran)
         # The hand-off needs the APR pool's thread ids; without them the schedule is a plain overlap.
         self._handoff = (
             CoreHandoff(workers, o.threads) if self._speculate and self.split.schedule == "handoff" else None
@@ -295,7 +296,8 @@ class KeyframeSelector:
         name = name if name is not None else Path(path).name
         t0 = _now()
         onnx = isinstance(self.apr, OnnxApr)
-        pending = self._speculation(str(path)) if self._speculate else None
+        # False: tried and deferred (the frame computes its SIFT after the APR, if needed)
+        pending = (self._speculation(str(path)) or False) if self._speculate else None
         try:
             img = self.apr.decode(path) if onnx else read_image(path)
             err = None
@@ -303,7 +305,7 @@ class KeyframeSelector:
             img, err = None, str(e)
         dt = 1e3 * (_now() - t0)
         if img is None:
-            if pending is not None:
+            if pending:
                 self._release(pending)
             return FrameResult(name, False, Reason.BAD_IMAGE, timings={"decode": dt, "total": dt}, error=err)
         return self._guarded(img, name, t0, {"decode": dt}, pending, str(path) if onnx else None)
@@ -320,15 +322,22 @@ class KeyframeSelector:
         color = frame.bgr if frame.bgr is not None else frame.luma
         return self._guarded(color, frame.name, _now(), {}, None, frame.luma)
 
-    def _speculation(self, src) -> tuple[Speculation, dict, object]:
-        """Start this frame's query SIFT in a pool thread: (the speculation, its timings, hand-off state)."""
+    def _speculation(self, src) -> tuple[Speculation, dict, object] | None:
+        """Start this frame's query SIFT in a pool thread: (the speculation, its timings, hand-off
+        state) — or None, deferred, while an abandoned SIFT still runs ("defer, never drop",
+        :class:`~ksapr.runtime.threads.SpeculationPool`): the frame then computes its query SIFT after
+        the APR, only if retrieval finds a candidate.  Decisions are the same either way."""
         if self._last_speculation is not None and not self._last_speculation.future.done():
             self._last_speculation.abandon()  # never reached here normally: a frame's result is awaited or abandoned
         state = self._handoff.begin() if self._handoff is not None else None
         ftm: dict[str, float] = {}  # filled by the SIFT thread
-        self._last_speculation = s = Speculation.start(
-            handoff_task(self._query_features, self._handoff, state), src, ftm
-        )
+        s = Speculation.start(handoff_task(self._query_features, self._handoff, state), src, ftm)
+        if s is None:
+            if self._handoff is not None:
+                self._handoff.end(state)
+            self.deferred += 1
+            return None
+        self._last_speculation = s
         return s, ftm, state
 
     def _release(self, pending, abandon: bool = True) -> None:
@@ -364,14 +373,14 @@ class KeyframeSelector:
         if pending is None and self._speculate:
             pending = self._speculation(image if features_from is None else features_from)
         # else: paper mode, a sequential split, or a pose file: SIFT only once there is a candidate
-        fut, ftm = pending[:2] if pending is not None else (None, None)
+        fut, ftm = pending[:2] if pending else (None, None)
         try:
             out = np.asarray(self._predict(image, name, tm), dtype=np.float64).reshape(-1)
         except BaseException:
-            if pending is not None:
+            if pending:
                 self._release(pending)
             raise
-        if pending is not None:
+        if pending:
             self._release(pending, abandon=False)
         if out.shape != (7,) or not np.all(np.isfinite(out)) or np.linalg.norm(out[3:]) < 1e-12:
             if fut is not None:
@@ -414,7 +423,7 @@ class KeyframeSelector:
 
     def close(self):
         if self._last_speculation is not None:
-            self._last_speculation.wait()
+            self._last_speculation.wait(60.0)  # bounded; the pool's exit hook waits for any other
         if self._owns_db:
             self.db.close()
 

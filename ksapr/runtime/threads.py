@@ -12,10 +12,14 @@ model digest, CPU, core count, thread budget, library versions and the sample.  
 
 **Speculation.**  An overlapped query SIFT starts before the pose is known; when the pose has no
 candidate (or is invalid) its result is useless, but OpenCV's SIFT cannot be cancelled.  Speculations
-run in a pool of warm threads (:class:`SpeculationPool`): an idle thread is reused (a fresh one
-page-faults SIFT's buffers in again, ~10 ms per frame), a busy one is never waited for — the next
-frame gets another thread instead of queueing behind it; an abandoned one is demoted to the lowest CPU
-priority (nice 19, Linux), finishes alone on CPU the next frame leaves idle, and retires.
+run in a bounded pool of warm threads (:class:`SpeculationPool`): an idle thread is reused (a fresh
+one page-faults SIFT's buffers in again, ~10 ms per frame); an abandoned one is demoted to the lowest
+CPU priority (nice 19, Linux), finishes alone on CPU the next frame leaves idle, and retires.  The
+policy is "defer, never drop": while an abandoned SIFT still runs, the next frame starts no
+speculation — it computes its query SIFT after the APR, and only if retrieval found a candidate — so
+at most one abandoned SIFT is alive at any moment and at most two speculation threads exist (300
+no-candidate frames no longer pile up threads and memory).  Decisions never change.  Before the
+interpreter finalises, the pool waits (bounded) for running speculations and ends its threads.
 
 **Core hand-off** (schedule ``handoff``, Linux).  Overlapping a one-thread APR with a one-thread SIFT
 leaves a core idle from the moment SIFT finishes until the APR does; giving the APR two threads
@@ -29,12 +33,15 @@ every core.  It needs the pool's thread ids (:func:`pool_threads`, from ``/proc`
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import hashlib
 import json
+import math
 import os
 import platform
 import queue
+import re
 import threading
 import time
 from concurrent.futures import Future
@@ -183,6 +190,7 @@ class _Worker(threading.Thread):
         self.pool = pool
         self.tid: int | None = None
         self.demoted = False  # nice 19 cannot be undone without privileges: a demoted worker retires
+        self.abandoned = False  # its current job's result will not be used
         self.jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._ready = threading.Event()
 
@@ -192,6 +200,7 @@ class _Worker(threading.Thread):
         while True:
             job = self.jobs.get()
             if job is None:
+                self.pool._gone(self)
                 return
             fn, args, fut = job
             if fut.set_running_or_notify_cancel():
@@ -206,20 +215,46 @@ class _Worker(threading.Thread):
 class SpeculationPool:
     """Threads for speculative work (the query SIFT).  An idle thread is reused — a fresh thread
     page-faults SIFT's ~30 MB of working buffers in again on every frame (measured: ~8000 minor faults
-    and +10 ms per 380² SIFT); a busy one (an abandoned speculation still running) is never waited for:
-    a new thread is started instead.  At most ``max_idle`` idle threads are kept."""
+    and +10 ms per 380² SIFT).  Bounded, "defer, never drop": :meth:`submit` returns None — the caller
+    runs the work itself, after the APR and only if it is still needed — while an abandoned
+    speculation is still running, or when ``max_threads`` threads are alive.  So at most one abandoned
+    SIFT is alive at any moment and at most ``max_threads`` (2) threads exist; none is waited for.
+    :meth:`shutdown` (also at interpreter exit) waits, bounded, for the running ones and ends the idle
+    ones, so no thread is inside OpenCV when the interpreter finalises."""
 
-    def __init__(self, max_idle: int = 2):
+    def __init__(self, max_idle: int = 2, max_threads: int = 2):
         self.max_idle = max_idle
+        self.max_threads = max(1, max_threads)
         self.threads_started = 0
+        self.deferred = 0  # submits refused (the caller ran the work itself, if needed)
         self._idle: list[_Worker] = []
+        self._alive: set[_Worker] = set()
+        self._retired: list[_Worker] = []
+        self._closed = False
         self._lock = threading.Lock()
 
-    def submit(self, fn, *args) -> Speculation:
+    def abandoned_running(self) -> bool:
         with self._lock:
-            w = self._idle.pop() if self._idle else None
-        if w is None:
-            w = _Worker(self)
+            return any(w.abandoned for w in self._alive)
+
+    def submit(self, fn, *args) -> Speculation | None:
+        """``fn(*args)`` in a pool thread, or None (deferred: see the class docstring)."""
+        with self._lock:
+            w = None
+            if not self._closed and not any(w.abandoned for w in self._alive):
+                if self._idle:
+                    w = self._idle.pop()
+                elif len(self._alive) < self.max_threads:
+                    w = _Worker(self)
+                    self._alive.add(w)
+            if w is None:
+                self.deferred += 1
+                return None
+            retired, self._retired = self._retired, []
+            fresh = not w.is_alive() and w.tid is None
+        for r in retired:  # already out of their loop: joining takes microseconds
+            r.join(1.0)
+        if fresh:
             w.start()
             w._ready.wait()
             with self._lock:
@@ -231,18 +266,43 @@ class SpeculationPool:
     def _back(self, w: _Worker) -> bool:
         """A worker finished a job: keep it (False: it retires)."""
         with self._lock:
-            if w.demoted or len(self._idle) >= self.max_idle:
+            w.abandoned = False
+            if self._closed or w.demoted or len(self._idle) >= self.max_idle:
+                self._alive.discard(w)
+                self._retired.append(w)
                 return False
             self._idle.append(w)
             return True
+
+    def _gone(self, w: _Worker) -> None:
+        with self._lock:
+            self._alive.discard(w)
 
     def _demote(self, s: Speculation) -> None:
         with self._lock:
             if s.future.done():
                 return
             s._worker.demoted = True
+            s._worker.abandoned = True
         with contextlib.suppress(AttributeError, OSError, PermissionError):
             os.setpriority(os.PRIO_PROCESS, s._worker.tid, 19)
+
+    def alive(self) -> int:
+        with self._lock:
+            return len(self._alive)
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Wait (at most ``timeout`` s) until no speculation is running; True if none is."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                busy = [w for w in self._alive if w not in self._idle]
+            if not busy:
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            busy[0].join(min(left, 0.05))  # returns early when that worker retires
 
     def close(self) -> None:
         """Let the idle threads exit (busy ones exit when done)."""
@@ -251,21 +311,35 @@ class SpeculationPool:
         for w in idle:
             w.jobs.put(None)
 
+    def shutdown(self, timeout: float = 60.0) -> bool:
+        """No new work; wait (bounded) for running speculations; end and join every thread."""
+        with self._lock:
+            self._closed = True
+        ok = self.wait_idle(timeout)
+        self.close()
+        with self._lock:
+            threads = list(self._alive) + self._retired
+        for w in threads:
+            w.join(1.0)
+        return ok
 
-#: The process-wide pool the selector's speculations run in.
+
+#: The process-wide pool the selector's speculations run in; shut down before the interpreter
+#: finalises (a thread still inside OpenCV then aborts the process: "terminate called …").
 POOL = SpeculationPool()
+atexit.register(POOL.shutdown)
 
 
 class Speculation:
     """``fn(*args)`` running in a pool thread (:meth:`SpeculationPool.submit`, or :meth:`start` on the
-    shared :data:`POOL`); :meth:`abandon` demotes a still-running one."""
+    shared :data:`POOL`, None when deferred); :meth:`abandon` demotes a still-running one."""
 
     def __init__(self, worker: _Worker, future: Future):
         self._worker = worker
         self.future = future
 
     @classmethod
-    def start(cls, fn, *args) -> Speculation:
+    def start(cls, fn, *args) -> Speculation | None:
         return POOL.submit(fn, *args)
 
     @property
@@ -288,9 +362,62 @@ class Speculation:
             self.future.exception(timeout)
 
 
-def _cache_file() -> Path:
-    base = os.environ.get("KSAPR_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "ksapr")
-    return Path(base) / "thread_splits.json"
+CACHE_FILE = "thread_splits.json"
+
+
+def _cache_file() -> Path | None:
+    """The split cache's file in the private cache folder (:mod:`ksapr.cache`), None if unusable."""
+    from ksapr.cache import private_dir
+
+    d = private_dir()
+    return None if d is None else d / CACHE_FILE
+
+
+def cpus_allowed() -> int:
+    """CPUs this process may run on (its affinity mask), else the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+_HEX16 = re.compile(r"[0-9a-f]{16}")
+
+
+def validate_cache(obj) -> dict:
+    """The split cache's content, checked shape by shape (ValueError / TypeError otherwise):
+    ``{"version", "hashes": {model key: 16 hex}, "entries": {key: {ort, cv, schedule, candidates_ms}}}``.
+    An entry's counts are checked against its thread budget when it is used (:func:`usable_entry`)."""
+    if not isinstance(obj, dict):
+        raise TypeError(f"expected a JSON object, got {type(obj).__name__}")
+    if obj.get("version") != CACHE_VERSION:
+        raise ValueError(f"version {obj.get('version')!r}, expected {CACHE_VERSION}")
+    hashes, entries = obj.get("hashes", {}), obj.get("entries", {})
+    if not isinstance(hashes, dict) or not all(isinstance(v, str) and _HEX16.fullmatch(v) for v in hashes.values()):
+        raise ValueError("'hashes' must map model keys to 16 hex digits")
+    if not isinstance(entries, dict):
+        raise TypeError("'entries' must be an object")
+    for k, e in entries.items():
+        if not isinstance(e, dict):
+            raise TypeError(f"entry {k!r} is not an object")
+        for f in ("ort", "cv"):
+            if type(e.get(f)) is not int:
+                raise TypeError(f"entry {k!r}: {f!r} must be an integer, got {e.get(f)!r}")
+        if e.get("schedule") not in SCHEDULES:
+            raise ValueError(f"entry {k!r}: unknown schedule {e.get('schedule')!r}")
+        ms = e.get("candidates_ms", {})
+        if not isinstance(ms, dict) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+            for v in ms.values()
+        ):
+            raise ValueError(f"entry {k!r}: 'candidates_ms' must map candidates to finite ms")
+    return {"version": CACHE_VERSION, "hashes": dict(hashes), "entries": dict(entries)}
+
+
+def usable_entry(e: dict, threads: int) -> bool:
+    """A cached split is used only if it is one of the candidates of this thread budget (so its
+    counts are within the budget — a split measured for more threads is never reused for fewer)."""
+    return (e["ort"], e["cv"], e["schedule"]) in candidates(threads) and max(e["ort"], e["cv"]) <= threads
 
 
 def cpu_model() -> str:
@@ -326,8 +453,8 @@ def cache_key(model_path, threads: int, memo: dict | None = None) -> str:
 
     from ksapr import __version__
 
-    return "|".join([model_digest(model_path, memo), cpu_model(), str(os.cpu_count()), str(threads), __version__,
-                     onnxruntime.__version__, cv2.__version__])  # fmt: skip
+    return "|".join([model_digest(model_path, memo), cpu_model(), str(os.cpu_count()), str(cpus_allowed()),
+                     str(threads), __version__, onnxruntime.__version__, cv2.__version__])  # fmt: skip
 
 
 def default_threads(schedule: str, threads: int) -> tuple[int, int]:
@@ -378,7 +505,10 @@ def run_schedule(infer, sift, cv_threads: int, schedule: str, handoff: CoreHando
         infer()
         if h:
             h.end(state)
-        s.result()
+        if s is None:  # deferred (an abandoned speculation still runs): as the selector does, after
+            sift()
+        else:
+            s.result()
     return 1e3 * (time.perf_counter() - t0)
 
 
@@ -428,19 +558,22 @@ def choose_split(
     content, and which schedule wins depends on whether SIFT or the APR takes longer), else synthetic."""
     from ksapr.runtime.features import FeatureExtractor
 
-    path = _cache_file()
-    cache = {}
-    if use_cache:
-        with contextlib.suppress(OSError, ValueError):
-            cache = json.loads(path.read_text())
-            if cache.get("version") != CACHE_VERSION:
-                cache = {}
-    gray = _synthetic_gray(feature_options.crop) if sample is None else np.ascontiguousarray(sample)
-    key = cache_key(model_path, threads, cache.setdefault("hashes", {}))
-    key += "|" + hashlib.sha256(gray.tobytes() + str(gray.shape).encode()).hexdigest()[:12]
-    hit = cache.get("entries", {}).get(key) if use_cache else None
+    from ksapr.cache import read_json_entry, warn
 
-    if hit and hit.get("schedule") in SCHEDULES:
+    if threads > cpus_allowed() and use_cache:
+        use_cache = False  # more threads than CPUs: measured, never cached (nor taken from the cache)
+    path = _cache_file() if use_cache else None
+    cache = (read_json_entry(path, validate_cache) if path is not None else None) or {
+        "version": CACHE_VERSION, "hashes": {}, "entries": {}}  # fmt: skip
+    gray = _synthetic_gray(feature_options.crop) if sample is None else np.ascontiguousarray(sample)
+    key = cache_key(model_path, threads, cache["hashes"])
+    key += "|" + hashlib.sha256(gray.tobytes() + str(gray.shape).encode()).hexdigest()[:12]
+    hit = cache["entries"].get(key) if path is not None else None
+    if hit is not None and not usable_entry(hit, threads):
+        warn(f"ksapr cache entry {path}: split {hit['ort']}+{hit['cv']} {hit['schedule']} is not a candidate for "
+             f"{threads} threads; measuring again")  # fmt: skip
+        hit = None
+    if hit:
         c = SplitChoice(hit["ort"], hit["cv"], hit["schedule"], "cache", hit.get("candidates_ms", {}))
         if c.schedule != "handoff" or handoff_supported():
             workers, apr, _ = build_pool(make_apr, c.ort, c.schedule == "sequential", c.schedule == "handoff")
@@ -470,13 +603,13 @@ def choose_split(
     best = min(results, key=results.get)
     c = SplitChoice(best[0], best[1], best[2], "measured",
                     {f"ort{a}_cv{b}_{sc}": v for (a, b, sc), v in results.items()})  # fmt: skip
-    if use_cache:
-        with contextlib.suppress(OSError):
-            from ksapr.io import atomic_write_text
+    if path is not None:
+        from ksapr.cache import write_entry
 
-            entries = cache.get("entries", {})
-            entries[key] = {"ort": c.ort, "cv": c.cv, "schedule": c.schedule, "candidates_ms": c.candidates_ms}
-            cache.update(version=CACHE_VERSION, entries=entries)
-            atomic_write_text(path, json.dumps(cache, indent=1))
+        cache["entries"][key] = {"ort": c.ort, "cv": c.cv, "schedule": c.schedule, "candidates_ms": c.candidates_ms}
+        try:
+            write_entry(path, json.dumps(cache, indent=1).encode())
+        except OSError as e:
+            warn(f"ksapr cache entry {path}: not written ({e.strerror or e})")
     workers, apr, _ = built[c.ort, c.schedule == "sequential"]
     return c, apr, workers

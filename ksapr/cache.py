@@ -1,0 +1,213 @@
+"""The kit's one cache mechanism: per-user private folders, entries validated before use.
+
+Every cache ksapr keeps (the measured thread split, the compiled OpenCV shim, the compiled C#
+verify / simulate executables) lives under :func:`cache_root` (``$KSAPR_CACHE_DIR``, else
+``$XDG_CACHE_HOME/ksapr``, else ``~/.cache/ksapr``), never at a predictable path of the shared temp
+folder.  :func:`private_dir` creates each folder ``0700`` and checks it on every use: a real folder
+(not a symbolic link), owned by the current user, not group- or world-writable.  A folder that fails
+the check is not used (a warning says why; the caller builds in a fresh private temporary folder).
+
+Entries are checked before use: a JSON entry (:func:`read_json_entry`) is a bounded regular file that
+parses and passes the caller's validator; an artefact (:func:`artefact`: a compiled library or
+executable) is a regular file whose sha256 equals the one recorded beside it when it was built.  A
+corrupt entry — malformed, a FIFO, a folder, a symbolic link, a digest that does not match — is
+ignored with a :class:`CacheWarning` and rewritten atomically (temporary + rename).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import stat
+import tempfile
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+from ksapr.errors import InputError
+
+ENTRY_LIMIT = 4 * 1024 * 1024  # a JSON cache entry (the thread splits) is a few KiB
+DIGEST_SUFFIX = ".sha256"
+
+
+class CacheWarning(UserWarning):
+    """A cache folder or entry was not trusted (and is rebuilt or bypassed)."""
+
+
+def warn(msg: str) -> None:
+    warnings.warn(msg, CacheWarning, stacklevel=3)
+
+
+def cache_root() -> Path:
+    base = os.environ.get("KSAPR_CACHE_DIR")
+    if not base:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        base = os.path.join(xdg, "ksapr") if xdg else os.path.join(os.path.expanduser("~"), ".cache", "ksapr")
+    return Path(base)
+
+
+def dir_problem(p: Path) -> str | None:
+    """Why ``p`` is not a private folder of the current user (None: it is one)."""
+    try:
+        st = os.lstat(p)
+    except OSError as e:
+        return f"cannot be examined ({e.strerror})"
+    if stat.S_ISLNK(st.st_mode):
+        return "is a symbolic link"
+    if not stat.S_ISDIR(st.st_mode):
+        return "is not a folder"
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        return f"is owned by uid {st.st_uid}, not by the current user ({os.getuid()})"
+    if st.st_mode & 0o022:
+        return f"is group- or world-writable (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+def private_dir(*parts: str) -> Path | None:
+    """``cache_root()/parts…``, each level created ``0700`` where missing and checked
+    (:func:`dir_problem`); None (with a warning) when one is not private."""
+    p = cache_root()
+    levels = [p]
+    for part in parts:
+        p = p / part
+        levels.append(p)
+    for i, level in enumerate(levels):
+        if not os.path.lexists(level):
+            try:
+                # The root's own ancestors (~/.cache) are created as usual; the cache levels 0700.
+                if i == 0:
+                    level.parent.mkdir(parents=True, exist_ok=True)
+                os.mkdir(level, 0o700)
+            except FileExistsError:
+                pass
+            except OSError as e:
+                warn(f"ksapr cache {level}: cannot be created ({e.strerror}); not caching")
+                return None
+        why = dir_problem(level)
+        if why is not None:
+            warn(f"ksapr cache {level}: {why}; not using it (remove it, or set KSAPR_CACHE_DIR)")
+            return None
+    return p
+
+
+@contextlib.contextmanager
+def scratch_dir(*parts: str):
+    """The private cache folder ``parts`` if usable, else a fresh private temporary folder (removed
+    afterwards): where a build goes either way."""
+    d = private_dir(*parts)
+    if d is not None:
+        yield d, True
+        return
+    tmp = Path(tempfile.mkdtemp(prefix="ksapr-cache-"))
+    try:
+        yield tmp, False
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _remove_entry(p: Path) -> None:
+    """Clear the way for a rewrite: whatever is at ``p`` (a corrupt file, folder, FIFO, link) goes —
+    only ever inside a private cache folder."""
+    try:
+        st = os.lstat(p)
+    except FileNotFoundError:
+        return
+    if stat.S_ISDIR(st.st_mode):
+        shutil.rmtree(p, ignore_errors=True)
+    else:
+        with contextlib.suppress(OSError):
+            os.unlink(p)
+
+
+def write_entry(p: Path, data: bytes) -> None:
+    """Atomically replace the entry ``p`` (in a folder :func:`private_dir` returned) by ``data``."""
+    from ksapr.io import atomic_write_bytes
+
+    _remove_entry_if_not_regular(p)
+    atomic_write_bytes(p, data)
+
+
+def _remove_entry_if_not_regular(p: Path) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        if not stat.S_ISREG(os.lstat(p).st_mode):
+            _remove_entry(p)
+
+
+def _regular_entry_bytes(p: Path, limit: int) -> bytes | None:
+    """The bytes of the regular file ``p`` (not a link, FIFO, device or folder), or None if absent;
+    ValueError saying why it is not usable."""
+    from ksapr.io import read_bytes_bounded
+
+    try:
+        st = os.lstat(p)
+    except FileNotFoundError:
+        return None
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError("not a regular file")
+    try:
+        return read_bytes_bounded(p, limit, "cache entry", error=InputError)
+    except InputError as e:
+        raise ValueError(str(e)) from None
+
+
+def read_json_entry(p: Path, validate: Callable[[object], object], limit: int = ENTRY_LIMIT):
+    """``validate(json of p)`` — or None when ``p`` is absent or fails (a warning; the caller
+    rewrites it).  ``validate`` raises ValueError / TypeError / KeyError on a bad shape."""
+    try:
+        data = _regular_entry_bytes(p, limit)
+        if data is None:
+            return None
+        return validate(json.loads(data.decode("utf-8")))
+    except (ValueError, TypeError, KeyError, AttributeError, RecursionError, UnicodeDecodeError) as e:
+        warn(f"ksapr cache entry {p}: ignored ({type(e).__name__}: {e}); it will be rewritten")
+        return None
+
+
+def file_sha256(p: Path) -> str:
+    from ksapr.io import sha256_file
+
+    return sha256_file(p)
+
+
+def artefact(folder: Path, name: str, build: Callable[[Path], None], trusted: bool = True) -> Path:
+    """``folder/name``, built by ``build(tmp_path)`` unless a valid entry is there: a regular file
+    whose sha256 equals the record ``name.sha256`` written beside it when it was built.  A mismatch
+    (or a non-regular entry) is ignored with a warning and rebuilt; ``trusted`` False (a throw-away
+    folder) always builds."""
+    p = folder / name
+    rec = folder / (name + DIGEST_SUFFIX)
+    if trusted:
+        try:
+            want = _regular_entry_bytes(rec, 256)
+            have = os.lstat(p) if want is not None else None
+            if want is not None and have is not None:
+                if not stat.S_ISREG(have.st_mode):
+                    raise ValueError(f"{name} is not a regular file")
+                if file_sha256(p) == want.decode("ascii", "replace").strip():
+                    return p
+                raise ValueError(f"{name}'s sha256 differs from the one recorded when it was built")
+            if os.path.lexists(p) and want is None:
+                raise ValueError(f"{name} has no recorded digest")
+        except FileNotFoundError:
+            pass
+        except (ValueError, OSError) as e:
+            warn(f"ksapr cache {folder}: ignoring the entry ({e}); rebuilding it")
+    from ksapr.io import clean_stale_temps
+
+    _remove_entry_if_not_regular(p)
+    clean_stale_temps(p)  # temporaries of builds that were killed
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}.ksapr-tmp.{os.getpid()}.", dir=folder)
+    os.close(fd)
+    tmp_p = Path(tmp)
+    try:
+        build(tmp_p)
+        digest = file_sha256(tmp_p)
+        os.replace(tmp_p, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp_p.unlink()
+        raise
+    write_entry(rec, (digest + "\n").encode())
+    return p
