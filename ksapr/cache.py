@@ -92,19 +92,62 @@ def private_dir(*parts: str) -> Path | None:
     return p
 
 
+TEMP_PREFIX = "ksapr-"
+
+
+def _stale_temp(p: Path) -> bool:
+    """A temporary folder of ours (``ksapr-WHAT.PID.*``, owned by this user) whose run is gone."""
+    from ksapr.io import _pid_alive
+
+    parts = p.name[len(TEMP_PREFIX) :].split(".")
+    if len(parts) < 3 or not parts[1].isdigit():
+        return False
+    try:
+        st = os.lstat(p)
+    except OSError:
+        return False
+    if not stat.S_ISDIR(st.st_mode) or (hasattr(os, "getuid") and st.st_uid != os.getuid()):
+        return False
+    pid = int(parts[1])
+    return pid != os.getpid() and not _pid_alive(pid)
+
+
+def clean_stale_temp_dirs(base: str | os.PathLike | None = None) -> int:
+    """Remove temporary folders (``ksapr-WHAT.PID.*``) that killed runs left in ``base`` (the temp
+    folder); only this user's, only those whose PID is gone.  Returns how many."""
+    base = Path(base or tempfile.gettempdir())
+    n = 0
+    with contextlib.suppress(OSError):
+        for p in base.glob(TEMP_PREFIX + "*.*.*"):
+            if _stale_temp(p):
+                shutil.rmtree(p, ignore_errors=True)
+                n += 1
+    return n
+
+
+@contextlib.contextmanager
+def temp_dir(what: str):
+    """A fresh private (0700) temporary folder ``$TMPDIR/ksapr-WHAT.PID.random``, removed afterwards;
+    one a killed run left is recognisable by its name and removed by the next run of any command
+    that takes one."""
+    clean_stale_temp_dirs()
+    d = Path(tempfile.mkdtemp(prefix=f"{TEMP_PREFIX}{what}.{os.getpid()}."))
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
 @contextlib.contextmanager
 def scratch_dir(*parts: str):
-    """The private cache folder ``parts`` if usable, else a fresh private temporary folder (removed
-    afterwards): where a build goes either way."""
+    """``(folder, cached)``: the private cache folder ``parts`` if usable, else a fresh private
+    temporary folder (:func:`temp_dir`, removed afterwards) — where a build goes either way."""
     d = private_dir(*parts)
     if d is not None:
         yield d, True
         return
-    tmp = Path(tempfile.mkdtemp(prefix="ksapr-cache-"))
-    try:
+    with temp_dir("cache") as tmp:
         yield tmp, False
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _remove_entry(p: Path) -> None:

@@ -61,7 +61,7 @@ def odd(tmp_path_factory):
 def test_csharp_reads_every_parameter_and_runs_the_reference(odd, tmp_path, capsys, rule):
     d, root = odd
     model = _with_rule(
-        make_pose_onnx(tmp_path / "m0.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32)), tmp_path / "m.onnx", rule
+        make_pose_onnx(tmp_path / "m0.onnx", [0, 0, 0, 1, 0, 0, 0], size=tuple(rule["size"])), tmp_path / "m.onnx", rule
     )
     b = tmp_path / "b"
     assert export_main(["unity", "--model", str(model), "--db", str(d / "odd.ksdb"), "--out", str(b)]) == 0

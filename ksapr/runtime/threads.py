@@ -407,8 +407,7 @@ def validate_cache(obj) -> dict:
             raise ValueError(f"entry {k!r}: unknown schedule {e.get('schedule')!r}")
         ms = e.get("candidates_ms", {})
         if not isinstance(ms, dict) or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
-            for v in ms.values()
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0 for v in ms.values()
         ):
             raise ValueError(f"entry {k!r}: 'candidates_ms' must map candidates to finite ms")
     return {"version": CACHE_VERSION, "hashes": dict(hashes), "entries": dict(entries)}
@@ -556,9 +555,8 @@ def choose_split(
     (spinning for the sequential split only).  ``sample``:
     a SIFT input typical of the scene (the selector passes a database image; SIFT's cost follows the
     content, and which schedule wins depends on whether SIFT or the APR takes longer), else synthetic."""
-    from ksapr.runtime.features import FeatureExtractor
-
     from ksapr.cache import read_json_entry, warn
+    from ksapr.runtime.features import FeatureExtractor
 
     if threads > cpus_allowed() and use_cache:
         use_cache = False  # more threads than CPUs: measured, never cached (nor taken from the cache)

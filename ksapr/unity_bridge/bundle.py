@@ -9,10 +9,12 @@ Layout::
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
 import shutil
+import stat
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,7 +24,7 @@ import numpy as np
 
 from ksapr import __version__
 from ksapr.errors import BundleError, KsaprError
-from ksapr.io import atomic_dir, atomic_path, check_output, files_under, read_json_bounded
+from ksapr.io import atomic_dir, atomic_path, check_output, files_under, read_bytes_bounded, read_json_bounded
 from ksapr.io import sha256_file as sha256
 from ksapr.runtime.conventions import check_conventions
 
@@ -273,54 +275,147 @@ def _file_problems(root: Path, mpath: Path, files: dict) -> list[str]:
     return bad
 
 
+#: Where the kit's own C# lives: a bundle's .cs file is the kit's if it equals the file of the same
+#: name here (so a change of the bundle's layout changes nothing in this rule).
+KIT_SOURCES = (TEMPLATES, HERE / "sim", HERE / "device_check")
+_PLACEHOLDER = re.compile(r"\{\{[A-Z_]+\}\}")
+_PLAIN_VALUE = r"[A-Za-z0-9_.+\-]{0,128}"  # what a rendered placeholder may hold: a name, a number, a version
+
+
+def kit_source(name: str) -> Path | None:
+    """The installed kit's own source file named ``name`` (a basename), or None."""
+    for d in KIT_SOURCES:
+        p = d / name
+        if p.is_file():
+            return p
+    return None
+
+
+def verified_code(path: Path) -> bytes:
+    """The bytes of the bundle's source ``path`` (read once), if it is the kit's own: sha256 equal to
+    the installed kit's file of the same name (for a template with placeholders: equal to it with each
+    placeholder rendered as a plain name or number).  Else :class:`BundleError`: "modified reader,
+    not run".  Callers compile these bytes, never the file again (it could change in between)."""
+    kit = kit_source(path.name)
+    if kit is None:
+        raise BundleError(f"{path.name}: not a source file of this ksapr ({__version__}); modified reader, not run")
+    mine = read_bytes_bounded(path, 16 * 1024 * 1024, "bundle script", error=BundleError)
+    ref = kit.read_bytes()
+    if hashlib.sha256(mine).digest() == hashlib.sha256(ref).digest():
+        return mine
+    text = ref.decode("utf-8")
+    if _PLACEHOLDER.search(text):
+        pattern = _PLAIN_VALUE.join(re.escape(x) for x in _PLACEHOLDER.split(text))
+        try:
+            if re.fullmatch(pattern, mine.decode("utf-8"), re.DOTALL):
+                return mine
+        except UnicodeDecodeError:
+            pass
+    raise BundleError(f"{path.name}: sha256 differs from this ksapr's ({__version__}) {kit.parent.name}/{kit.name}; "
+                      "modified reader, not run")  # fmt: skip
+
+
+def modified_code(path: Path) -> str | None:
+    """None if :func:`verified_code` accepts ``path``, else why not."""
+    try:
+        verified_code(path)
+    except BundleError as e:
+        return str(e)
+    return None
+
+
+def snapshot_code(paths, dest: Path) -> list[Path]:
+    """Each bundle source proved to be the kit's own (:func:`verified_code`), written under its own
+    name into the private folder ``dest``: what is compiled.  BundleError for the first that is not."""
+    out = []
+    for p in paths:
+        q = dest / Path(p).name
+        q.write_bytes(verified_code(Path(p)))
+        out.append(q)
+    return out
+
+
+def tree_problems(root: Path) -> list[str]:
+    """Symbolic links (to files or folders, anywhere in the bundle) and special files (FIFOs,
+    devices, sockets): a bundle holds folders and regular files only.  Not followed."""
+    bad = []
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        for n in dirnames + filenames:
+            p = Path(dirpath) / n
+            st = os.lstat(p)
+            rel = p.relative_to(root).as_posix()
+            if stat.S_ISLNK(st.st_mode):
+                bad.append(f"{rel}: is a symbolic link (to {os.readlink(p)}); a bundle holds no links")
+            elif not (stat.S_ISDIR(st.st_mode) or stat.S_ISREG(st.st_mode)):
+                bad.append(f"{rel}: is not a regular file or folder")
+    return bad
+
+
 def check_bundle(path: str, device_reader: bool = True) -> BundleVerification:
     """Every check of ``--verify``, collected (never raises for what it finds; an unreadable
     manifest is a :class:`BundleError`).  ``problems`` are the Python checks' findings;
-    ``device_reader`` the verdict of the bundle's own C# reader under mono, run independently."""
+    ``device_reader`` the verdict of the bundle's own C# reader under mono — run only once every
+    file matches the manifest (no link, nothing extra) and only if the reader is byte for byte the
+    kit's own (:func:`modified_code`); the bundle's code never runs before that."""
     root = Path(path)
     mpath, man = read_manifest(root)
     files = man["files"]
     scene_dir = mpath.parent
     rep = BundleVerification(str(root), man["scene"], len(files), bool(man["unity"].get("compatible")))
-    rep.problems = _file_problems(root, mpath, files)
-    reader = root / "Assets/KSAPR/Scripts/KsAprDatabase.cs"
-    if device_reader:
-        from ksapr.unity_bridge.device import device_reader_verdict
-
-        db_file = scene_dir / "database.ksdb"
-        if not reader.is_file() or not db_file.is_file():
-            rep.device_reader = "error: the bundle lacks KsAprDatabase.cs or database.ksdb"
-        else:
-            rep.device_reader = device_reader_verdict(db_file, reader)
+    rep.problems = tree_problems(root) + _file_problems(root, mpath, files)
     if rep.problems:  # the files are not what the manifest says: do not run them
+        rep.device_reader = "not run: the bundle's files do not match its manifest"
         return rep
     try:
         apr, db, lint = _model_and_db(str(scene_dir / "model.onnx"), str(scene_dir / "database.ksdb"))
     except KsaprError as e:
         rep.problems.append(str(e))
-        return rep
-    try:
-        if db.n == 0:
-            rep.problems.append("the bundle's database holds no images")
-            return rep
-        want = build_manifest(apr, db, lint, man["scene"], files)
-        for key in ("model", "database", "params", "pose_frame", "camera_axes", "unity"):
-            if want[key] != man.get(key):
-                rep.problems.append(f"manifest '{key}' does not match the files ({man.get(key)!r} vs {want[key]!r})")
-        img = cv2.cvtColor(db.image(0), cv2.COLOR_GRAY2BGR)
-        pose = apr.infer(apr.preprocess(img))
-        if pose.shape != (1, 7) or not np.all(np.isfinite(pose)):
-            rep.problems.append(f"model output on a stored image is not a finite [1,7] pose: {pose.tolist()}")
-        else:
-            from ksapr.runtime.retrieval import PoseRetriever
-
-            rep.model_pose_on_image0 = pose[0].tolist()
-            rep.retrieved_for_it = int(
-                PoseRetriever(db.positions, db.rotations, db.params.d_th).query(pose[0, :3], pose[0, 3:])
-            )
-    finally:
-        db.close()
+    else:
+        try:
+            _model_checks(rep, man, files, apr, db, lint)
+        finally:
+            db.close()
+    if device_reader:
+        rep.device_reader = _run_device_reader(root, files, scene_dir / "database.ksdb")
     return rep
+
+
+def _run_device_reader(root: Path, files: dict, db_file: Path) -> str:
+    """The verdict of the bundle's KsAprDatabase.cs (found by name among the manifest's files)."""
+    from ksapr.unity_bridge.device import device_reader_verdict
+
+    readers = [root / rel for rel in files if Path(rel).name == "KsAprDatabase.cs"]
+    if len(readers) != 1 or not db_file.is_file():
+        return "error: the bundle lacks KsAprDatabase.cs or database.ksdb"
+    from ksapr.cache import temp_dir
+
+    with temp_dir("verify") as d:
+        try:
+            (reader,) = snapshot_code(readers, d)
+        except BundleError as e:
+            return f"error: {e}"
+        return device_reader_verdict(db_file, reader)
+
+
+def _model_checks(rep: BundleVerification, man: dict, files: dict, apr, db, lint) -> None:
+    if db.n == 0:
+        rep.problems.append("the bundle's database holds no images")
+        return
+    want = build_manifest(apr, db, lint, man["scene"], files)
+    for key in ("model", "database", "params", "pose_frame", "camera_axes", "unity"):
+        if want[key] != man.get(key):
+            rep.problems.append(f"manifest '{key}' does not match the files ({man.get(key)!r} vs {want[key]!r})")
+    img = cv2.cvtColor(db.image(0), cv2.COLOR_GRAY2BGR)
+    pose = apr.infer(apr.preprocess(img))
+    if pose.shape != (1, 7) or not np.all(np.isfinite(pose)):
+        rep.problems.append(f"model output on a stored image is not a finite [1,7] pose: {pose.tolist()}")
+    else:
+        from ksapr.runtime.retrieval import PoseRetriever
+
+        rep.model_pose_on_image0 = pose[0].tolist()
+        rep.retrieved_for_it = int(
+            PoseRetriever(db.positions, db.rotations, db.params.d_th).query(pose[0, :3], pose[0, 3:])
+        )
 
 
 def verify_bundle(path: str, device_reader: bool = True) -> BundleVerification:

@@ -16,7 +16,6 @@ import json
 import os
 import shutil
 import subprocess
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -26,7 +25,6 @@ from ksapr.errors import BundleError
 
 HERE = Path(__file__).parent
 SIM = HERE / "sim"
-CACHE = Path(tempfile.gettempdir()) / "ksapr-simulate"
 STAGES = ("frame_source", "apr_preprocess", "apr", "retrieve", "feature_preprocess", "query_features", "db_features",
           "match", "total")  # fmt: skip
 PY_STAGES = {"frame_source": "decode"}  # C# name → Python name where they differ
@@ -76,39 +74,74 @@ def _digest(*paths: Path) -> str:
     return h.hexdigest()[:16]
 
 
+CACHE_PARTS = ("simulate",)  # compiled shim and executables: the private cache (ksapr.cache), never $TMPDIR
+SIM_SOURCES = ("KsAprDatabase.cs", "KsAprRetrieval.cs", "KsAprPipeline.cs")  # the bundle's C# that runs
+
+
+def bundle_sources(bundle: Path, names=SIM_SOURCES) -> list[Path]:
+    """The bundle's files named ``names`` (by basename, wherever the bundle's layout puts them; the
+    manifest lists them), each exactly once."""
+    from ksapr.unity_bridge.bundle import read_manifest
+
+    _, man = read_manifest(bundle)
+    out = []
+    for n in names:
+        hits = [bundle / rel for rel in man["files"] if Path(rel).name == n]
+        if len(hits) != 1:
+            raise BundleError(f"{bundle}: the bundle's manifest lists {len(hits)} {n}; rebuild it with this ksapr")
+        out.append(hits[0])
+    return out
+
+
 def build(bundle: Path) -> tuple[Path, Path]:
-    """(folder holding libksapr_cv_shim.so, KsAprSimulate.exe built from the bundle's scripts)."""
+    """(folder holding libksapr_cv_shim.so, KsAprSimulate.exe built from the bundle's scripts) — the
+    scripts only once each is proved the kit's own (:func:`ksapr.unity_bridge.bundle.verified_code`);
+    both built into the private cache and checked against the digests recorded when they were built."""
+    from ksapr.cache import artefact, private_dir, temp_dir
+    from ksapr.unity_bridge.bundle import snapshot_code
+
     tools = _tools()
-    scripts = bundle / "Assets" / "KSAPR" / "Scripts"
-    srcs = [scripts / n for n in ("KsAprDatabase.cs", "KsAprRetrieval.cs", "KsAprPipeline.cs")]
-    for s in srcs:
-        if not s.is_file():
-            raise BundleError(f"{bundle}: the bundle lacks {s.relative_to(bundle)}; rebuild it with this ksapr")
+    cache = private_dir(*CACHE_PARTS)
+    if cache is None:
+        raise BundleError("--simulate builds into the private cache folder, which is not usable (see the warning)")
     shim_src = SIM / "ksapr_cv_shim.cpp"
-    libdir = CACHE / f"shim-{_digest(shim_src)}"
-    lib = libdir / "libksapr_cv_shim.so"
-    if not lib.is_file():
-        libdir.mkdir(parents=True, exist_ok=True)
-        tmp = libdir / f".lib.{os.getpid()}.so"
-        r = subprocess.run([tools["g++"], "-O2", "-shared", "-fPIC", str(shim_src), *tools["opencv_flags"], "-o", str(tmp)],
+    libdir = private_dir(*CACHE_PARTS, f"shim-{_digest(shim_src)}")
+    if libdir is None:
+        raise BundleError("--simulate: the shim's cache folder is not private (see the warning)")
+
+    def build_lib(out: Path) -> None:
+        r = subprocess.run([tools["g++"], "-O2", "-shared", "-fPIC", str(shim_src), *tools["opencv_flags"], "-o", str(out)],
                            capture_output=True, text=True)  # fmt: skip
         if r.returncode != 0:
             raise BundleError(f"building the OpenCV shim failed: {(r.stdout + r.stderr).strip()[-400:]}")
-        tmp.replace(lib)
-    cs = [SIM / "KsAprSimulate.cs", SIM / "OpenCVForUnityShim.cs", *srcs]
-    exe = CACHE / f"sim-{_digest(*cs)}.exe"
-    if not exe.is_file():
-        CACHE.mkdir(parents=True, exist_ok=True)
-        tmp = exe.with_name(f".{exe.name}.{os.getpid()}")
-        r = subprocess.run(
-            [tools["mcs"], "-nologo", "-optimize+", f"-out:{tmp}", *map(str, cs)], capture_output=True, text=True
-        )
-        if r.returncode != 0:
-            raise BundleError(
-                f"the bundle's C# does not compile against the shim: {(r.stdout + r.stderr).strip()[-600:]}"
-            )
-        tmp.replace(exe)
+
+    artefact(libdir, "libksapr_cv_shim.so", build_lib)
+    with temp_dir("sim-src") as d:
+        srcs = snapshot_code(bundle_sources(bundle), d)  # "modified reader, not run" otherwise
+        cs = [SIM / "KsAprSimulate.cs", SIM / "OpenCVForUnityShim.cs", *srcs]
+
+        def build_exe(out: Path) -> None:
+            r = subprocess.run([tools["mcs"], "-nologo", "-optimize+", f"-out:{out}", *map(str, cs)], capture_output=True,
+                               text=True)  # fmt: skip
+            if r.returncode != 0:
+                raise BundleError(
+                    f"the bundle's C# does not compile against the shim: {(r.stdout + r.stderr).strip()[-600:]}"
+                )
+
+        exe = artefact(cache, f"sim-{_digest(*cs)}.exe", build_exe)
     return libdir, exe
+
+
+def mono_failure(rc: int, stderr: str, stdout: str = "") -> str:
+    """One line for a failed mono run: the exception's type and message (the cause), not its stack."""
+    text = (stderr or stdout).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    causes = [
+        ln for ln in lines if not ln.startswith("at ") and not ln.startswith("---") and "Unhandled Exception" not in ln
+    ]
+    causes = [c[len("[ERROR] FATAL UNHANDLED EXCEPTION: ") :] if c.startswith("[ERROR] FATAL") else c for c in causes]
+    cause = causes[0] if causes else (lines[-1] if lines else "no output")
+    return f"the C# pipeline failed (exit {rc}): {cause[:400]}"
 
 
 def _medians(rows, key: str, stages, rename=None) -> dict:
@@ -130,12 +163,19 @@ def simulate(bundle: str, pred: str, image_root: str, mode: str = "fast", dump_n
 
     if mode not in ("paper", "fast"):
         raise BundleError(f"--mode must be paper or fast, got {mode!r}")
+    from ksapr.cache import temp_dir
+    from ksapr.unity_bridge.bundle import check_bundle
+
     root = Path(bundle)
     mpath, man = read_manifest(root)
     db = mpath.parent / "database.ksdb"
     poses = read_poses(pred)
+    rep = check_bundle(str(root), device_reader=False)  # every manifest check before any bundle code runs
+    if rep.problems:
+        raise BundleError(f"{root}: not simulated — " + "; ".join(rep.problems))
     libdir, exe = build(root)
-    with tempfile.TemporaryDirectory(prefix="ksapr-sim-") as dump:
+    with temp_dir("sim") as dump:
+        dump = str(dump)
         env = {**os.environ, "LD_LIBRARY_PATH": f"{libdir}:{os.environ.get('LD_LIBRARY_PATH', '')}"}
         argv = [
             shutil.which("mono"),
@@ -150,7 +190,7 @@ def simulate(bundle: str, pred: str, image_root: str, mode: str = "fast", dump_n
         ]
         r = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=3600)
         if r.returncode != 0:
-            raise BundleError(f"the C# pipeline failed (exit {r.returncode}): {(r.stderr or r.stdout).strip()[-600:]}")
+            raise BundleError(mono_failure(r.returncode, r.stderr, r.stdout))
         lines = [json.loads(ln) for ln in r.stdout.splitlines() if ln.strip()]
         native, cs_config = lines[0]["native_opencv"], lines[0]["config"]
         cs = lines[1:]
