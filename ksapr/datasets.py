@@ -31,7 +31,7 @@ import numpy as np
 from ksapr.errors import DatasetError, PoseError
 from ksapr.io import TEXT_LIMIT, read_json_bounded, read_text_bounded
 from ksapr.params import KS_DEFAULTS, KsParams
-from ksapr.pose import MAX_ABS_POSITION, matrix_to_pose, quat_conjugate
+from ksapr.pose import MAX_ABS_POSITION, matrix_to_pose, quat_conjugate, rotation_problem
 from ksapr.posefile import PoseSet, parse_pose_lines, read_poses
 
 LAYOUTS = ("7scenes", "cambridge", "nerf", "posefile")
@@ -165,8 +165,9 @@ def _check_matrix(m: np.ndarray, where: str) -> None:
         raise DatasetError(f"{where}: expected a finite 4x4 camera-to-world matrix, got shape {m.shape}")
     if np.abs(m[:3, 3]).max() > MAX_ABS_POSITION:
         raise DatasetError(f"{where}: position beyond ±{MAX_ABS_POSITION:g} scene units; not a real pose")
-    if abs(np.linalg.det(m[:3, :3])) < 1e-6:
-        raise DatasetError(f"{where}: rotation part is singular; not a camera pose")
+    why = rotation_problem(m[:3, :3])
+    if why is not None:
+        raise DatasetError(f"{where}: the rotation part is {why}; not a camera pose")
 
 
 def _text(p: Path, what: str, limit: int = TEXT_LIMIT) -> str:
@@ -220,7 +221,7 @@ def _read_nerf(root: Path, split: str, strict: bool, allow_outside: bool = False
                 m = np.asarray(fr["transform_matrix"], dtype=np.float64)
             except (KeyError, TypeError, ValueError, OverflowError) as e:
                 raise DatasetError(f"{fn}: frames[{k}] lacks file_path / transform_matrix ({e})") from None
-            _check_matrix(m, f"{fn}: frames[{k}].transform_matrix")
+            _check_matrix(m, f"{fn}: frames[{k}] ({rel[:200]!r}) transform_matrix")
             rel = os.path.normpath(rel).replace(os.sep, "/")
             p = fn.parent / rel
             if not p.suffix:

@@ -13,6 +13,7 @@ of the same output.  Outputs honour the umask.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -141,6 +142,9 @@ def clean_stale_temps(path: str | os.PathLike) -> int:
                 continue
             if pid == os.getpid() or _pid_alive(pid):
                 continue
+            prev = p / "x"
+            if tag == OLD_TAG and not os.path.lexists(path) and prev.is_dir() and not prev.is_symlink():
+                os.replace(prev, path)  # killed between the two renames: the previous output comes back
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p, ignore_errors=True)
             else:
@@ -200,10 +204,67 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 
 @contextlib.contextmanager
+def temp_dir_beside(path: str | os.PathLike):
+    """A scratch folder for building ``path``: beside it, named ``.NAME.ksapr-tmp.PID.*`` (so a killed
+    run's is recognised and removed by the next run for the same output), removed afterwards.  In
+    the private temporary folder (:func:`ksapr.cache.temp_dir`) when ``path``'s folder does not exist."""
+    path = Path(os.path.abspath(path))
+    if not path.parent.is_dir():
+        from ksapr.cache import temp_dir
+
+        with temp_dir("export") as d:
+            yield d
+        return
+    clean_stale_temps(path)
+    d = Path(tempfile.mkdtemp(prefix=_prefix(path), dir=path.parent))
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP if hasattr(errno, "ENOTSUP") else errno.EINVAL):
+        return False  # the kernel or the filesystem cannot: fall back to two renames
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _holds_cwd(path: Path) -> bool:
+    try:
+        cwd = Path.cwd().resolve()
+    except OSError:
+        return False
+    target = path.resolve()
+    return cwd == target or target in cwd.parents
+
+
+@contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike):
     """Yield a temporary directory beside ``path``; on success it replaces ``path`` whole
-    (``path`` must have passed :func:`check_output` as a folder output)."""
-    path = Path(path)
+    (``path`` must have passed :func:`check_output` as a folder output).
+
+    The previous output stays recoverable at every instant: on Linux the two folders are swapped in
+    one atomic step (``RENAME_EXCHANGE``) and the previous one then removed; elsewhere it is first
+    renamed to ``.NAME.ksapr-old.PID.*/x``, which the next run puts back if this one was killed
+    before the new folder took its place (:func:`clean_stale_temps`)."""
+    path = Path(os.path.abspath(path))
+    if _holds_cwd(path):
+        raise OutputPathError(
+            f"{path}: is the current folder (or holds it); an output folder is replaced whole — "
+            "give its path from outside it (e.g. ../NAME)"
+        )
     if path.is_symlink() or (path.exists() and not path.is_dir()):
         raise OutputPathError(f"{path}: exists and is not a folder; ksapr will not replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -215,6 +276,9 @@ def atomic_dir(path: str | os.PathLike):
             if not p.is_symlink():
                 _apply_umask(p, p.is_dir())
         if path.exists():
+            if _exchange(tmp, path):  # tmp now holds the previous output
+                shutil.rmtree(tmp, ignore_errors=True)
+                return
             old = Path(tempfile.mkdtemp(prefix=_prefix(path, OLD_TAG), dir=path.parent))
             os.replace(path, old / "x")
             os.replace(tmp, path)
@@ -238,9 +302,24 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 # -- what counts as a previous output of a kind ----------------------------------------------------
+RECOGNISE_LIMIT = 64 * 1024 * 1024  # a manifest / summary read to recognise an output folder
+
+
 def _head(path: Path, n: int) -> bytes:
-    with open(path, "rb") as f:
-        return f.read(n)
+    """The first ``n`` bytes of a regular file (a FIFO or device is never opened blocking)."""
+    fd, _ = open_regular(path, "file", error=InputError)
+    try:
+        return os.read(fd, n)
+    finally:
+        os.close(fd)
+
+
+def _json_of(path: Path):
+    """A regular file's JSON, bounded (None if it is not one)."""
+    try:
+        return read_json_bounded(path, "JSON file", RECOGNISE_LIMIT, error=InputError)
+    except InputError:
+        return None
 
 
 def _is_ksdb(p: Path) -> bool:
@@ -250,6 +329,8 @@ def _is_ksdb(p: Path) -> bool:
 def _is_onnx_of_ksapr(p: Path) -> bool:
     if _head(p, 8)[4:8] == b"ORTM":  # ORT-format variant
         return True
+    if p.stat().st_size > 2**31:  # beyond protobuf's limit: not a model ksapr wrote
+        return False
     try:
         import onnx
 
@@ -280,6 +361,15 @@ def _is_posefile(p: Path) -> bool:
     return True
 
 
+#: The first line of every ``ksapr-run --kept`` file: how a later run knows the file is its own.
+KEPT_HEADER = "ksapr-run --kept: the keyframes' predicted poses (image_name x y z qw qx qy qz)"
+
+
+def _is_kept_posefile(p: Path) -> bool:
+    first = _head(p, 4096).split(b"\n", 1)[0].lstrip(b"\xef\xbb\xbf").strip()
+    return first == f"# {KEPT_HEADER}".encode() and _is_posefile(p)
+
+
 def _is_bundle_zip(p: Path) -> bool:
     try:
         with zipfile.ZipFile(p) as z:
@@ -299,10 +389,10 @@ def _is_bundle_dir(d: Path) -> bool:
     found = list(d.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
     if len(found) != 1:
         return False
+    man = _json_of(found[0])
     try:
-        man = json.loads(found[0].read_text())
         listed = set(man["files"]) | {found[0].relative_to(d).as_posix()}
-    except (ValueError, KeyError, TypeError, OSError):
+    except (KeyError, TypeError):
         return False
     return "ksapr_version" in man and files_under(d) <= listed
 
@@ -314,11 +404,8 @@ def _is_bench_dir(d: Path) -> bool:
 
 
 def _is_demo_dir(d: Path) -> bool:
-    p = d / "summary.json"
-    try:
-        return p.is_file() and "apr_training" in json.loads(p.read_text())
-    except (ValueError, OSError):
-        return False
+    s = _json_of(d / "summary.json")
+    return isinstance(s, dict) and "apr_training" in s
 
 
 #: kind → (is a folder, recogniser of a previous output of that kind, description)
@@ -327,6 +414,7 @@ OUTPUT_KINDS: dict[str, tuple[bool, Callable[[Path], bool], str]] = {
     "onnx": (False, _is_onnx_of_ksapr, "a model exported by ksapr"),
     "jsonl": (False, _is_results_jsonl, "ksapr-run results (JSON lines)"),
     "posefile": (False, _is_posefile, "a pose file"),
+    "kept": (False, _is_kept_posefile, "a pose file written by ksapr-run --kept"),
     "zip": (False, _is_bundle_zip, "a zipped ksapr Unity bundle"),
     "bundle": (True, _is_bundle_dir, "a ksapr Unity bundle (whose manifest lists every file in it)"),
     "bench": (True, _is_bench_dir, "a ksapr-bench report folder"),
@@ -368,6 +456,11 @@ def check_output(path: str | os.PathLike | None, kind: str, inputs=(), flag: str
         st = None
     except OSError as e:
         raise OutputPathError(f"{flag} {path}: cannot be examined ({e.strerror})") from None
+    if is_dir and st is not None and _holds_cwd(path):
+        raise OutputPathError(
+            f"{flag} {path}: is the current folder (or holds it); an output folder is replaced whole — "
+            "give its path from outside it (e.g. ../NAME)"
+        )
     if st is not None:
         if stat.S_ISLNK(st.st_mode):
             raise OutputPathError(f"{flag} {path}: is a symbolic link; ksapr will not replace it")
@@ -380,7 +473,7 @@ def check_output(path: str | os.PathLike | None, kind: str, inputs=(), flag: str
         empty_dir = is_dir and not any(path.iterdir())
         try:
             ours = empty_dir or recognise(path)
-        except OSError:
+        except (OSError, KsaprError):
             ours = False
         if not ours:
             raise OutputPathError(

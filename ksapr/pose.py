@@ -24,6 +24,9 @@ ZERO_NORM = 1e-12
 #: Positions beyond this (scene units) are refused as input: no real scene is that large, and beyond
 #: float32's range a packed pose would silently become infinite.
 MAX_ABS_POSITION = 1e12
+#: A matrix read as a rotation must be orthonormal to this (max |RᵀR − I|) with det +1: real datasets
+#: are within 1e-5 (the fox capture: 1.2e-6); a reflection, a scale or a shear is not a camera pose.
+ROTATION_TOLERANCE = 1e-3
 
 
 def _as_array(x, last: int, what: str) -> np.ndarray:
@@ -40,7 +43,8 @@ def normalize_quat(q) -> np.ndarray:
         raise PoseError("quaternion has non-finite components (NaN or inf)")
     with np.errstate(over="ignore", under="ignore"):
         n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if not np.all(np.isfinite(n)) or np.any((n < 1e-150) & (n > 0)):
+    nonzero = np.max(np.abs(q), axis=-1, keepdims=True) > 0
+    if not np.all(np.isfinite(n)) or np.any((n < 1e-150) & nonzero):  # n may underflow to 0
         # Huge or tiny finite components: rescale first, so 1e200 stays a rotation (not zeros).
         s = np.max(np.abs(q), axis=-1, keepdims=True)
         q = q / np.where(s > 0, s, 1.0)
@@ -91,6 +95,21 @@ def quat_to_matrix(q) -> np.ndarray:
         axis=-1,
     )
     return r.reshape(r.shape[:-1] + (3, 3))
+
+
+def rotation_problem(r) -> str | None:
+    """Why the 3×3 matrix ``r`` is not a rotation (None if it is one, within :data:`ROTATION_TOLERANCE`)."""
+    r = np.asarray(r, dtype=np.float64)
+    if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+        return f"not a finite 3x3 matrix (shape {r.shape})"
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = float(np.abs(r.T @ r - np.eye(3)).max())
+        det = float(np.linalg.det(r))
+    if not np.isfinite(err) or err > ROTATION_TOLERANCE:
+        return f"not orthonormal (max |RᵀR − I| = {err:.3g}; a scale or shear is not a rotation)"
+    if det < 0:
+        return f"a reflection (det {det:.3g}), not a rotation"
+    return None
 
 
 def matrix_to_quat(r) -> np.ndarray:

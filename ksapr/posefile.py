@@ -68,8 +68,8 @@ def parse_pose_lines(lines, source: str = "<string>") -> PoseSet:
                 f"{source}:{lineno}: position component beyond ±{MAX_ABS_POSITION:g} scene units; not a real pose"
             )
         qn = math.sqrt(sum(x * x for x in v[3:]))
-        if not math.isfinite(qn) or 0 < qn < 1e-150:  # huge or tiny components: rescale, never zero them
-            s = max(abs(x) for x in v[3:])
+        s = max(abs(x) for x in v[3:])
+        if not math.isfinite(qn) or (qn < 1e-150 and s > 0):  # huge or tiny (underflowing) parts: rescale
             v = v[:3] + [x / s for x in v[3:]]
             qn = math.sqrt(sum(x * x for x in v[3:]))
         if qn < ZERO_NORM:
@@ -91,8 +91,8 @@ def read_poses(path: str | os.PathLike) -> PoseSet:
     return parse_pose_lines(text.splitlines(), str(path))
 
 
-def format_poses(poses: PoseSet) -> str:
-    out = []
+def format_poses(poses: PoseSet, header: str | None = None) -> str:
+    out = [f"# {header}"] if header else []
     for name, t, q in zip(poses.names, poses.t, poses.q):
         if any(c.isspace() for c in name):
             raise PoseFileError(f"image name {name!r} contains white space; the pose format cannot hold it")
@@ -100,9 +100,9 @@ def format_poses(poses: PoseSet) -> str:
     return "\n".join(out) + ("\n" if out else "")
 
 
-def write_poses(path: str | os.PathLike, poses: PoseSet) -> None:
-    """Write atomically (temp file + rename)."""
-    atomic_write_text(path, format_poses(poses))
+def write_poses(path: str | os.PathLike, poses: PoseSet, header: str | None = None) -> None:
+    """Write atomically (temp file + rename); ``header``: a first ``#`` comment line."""
+    atomic_write_text(path, format_poses(poses, header))
 
 
 @dataclass

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -207,18 +207,117 @@ def calibrate_gamma(
 
 
 def die_with_parent() -> None:
-    """Worker initializer: the worker gets SIGKILL when its parent dies (Linux ``PR_SET_PDEATHSIG``),
-    so a killed ``ksapr-export db --workers N`` leaves no orphan blocked on its queue forever."""
+    """Worker set-up: the worker gets SIGKILL when its parent dies (Linux ``PR_SET_PDEATHSIG``), so a
+    killed ``ksapr-export db --workers N`` leaves no orphan blocked on its queue forever; the CLI's
+    signal handlers are not inherited (SIGTERM kills a worker; Ctrl-C is the parent's to handle)."""
     import ctypes
     import signal
 
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):  # not Linux: the executor's own shutdown has to do
+    except (OSError, AttributeError):  # not Linux: the parent's shutdown has to do
         return
     if os.getppid() == 1:  # the parent died before prctl took effect
         os._exit(1)
+
+
+def _worker_loop(conn) -> None:
+    """A packing worker: jobs ``(i, job)`` in, ``(i, ok, result or exception)`` out, until None."""
+    die_with_parent()
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        i, job = msg
+        try:
+            out = (i, True, _process(job))
+        except Exception as e:  # delivered to the parent, which raises it
+            out = (i, False, e)
+        try:
+            conn.send(out)
+        except Exception as e:  # an unpicklable exception: its text
+            conn.send((i, False, KsaprError(f"{type(e).__name__}: {e}")))
+
+
+def _signal_name(code: int | None) -> str:
+    import signal
+
+    if code is None or code >= 0:
+        return f"exit status {code}"
+    try:
+        return f"signal {signal.Signals(-code).name}"
+    except ValueError:
+        return f"signal {-code}"
+
+
+def map_workers(jobs: list, workers: int, on_done=lambda: None, what=lambda job: str(job[0])) -> list:
+    """``[_process(job) for job in jobs]`` in ``workers`` processes, results in order.  A worker that
+    dies (killed, crashed) fails the packing at once with one line naming the image it held and the
+    signal; the other workers are stopped.  An exception raised in a worker is raised here."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context()
+    procs, conns, busy = [], [], {}
+    results: list = [None] * len(jobs)
+    todo = list(range(len(jobs)))[::-1]
+    done = 0
+
+    def give(k: int) -> None:
+        if todo:
+            i = todo.pop()
+            conns[k].send((i, jobs[i]))
+            busy[k] = i
+
+    try:
+        for _ in range(min(workers, len(jobs))):
+            a, b = ctx.Pipe()
+            p = ctx.Process(target=_worker_loop, args=(b,), daemon=True, name="ksapr-pack")
+            p.start()
+            b.close()
+            procs.append(p)
+            conns.append(a)
+        for k in range(len(procs)):
+            give(k)
+        while done < len(jobs):
+            ready = set(wait([conns[k] for k in busy] + [procs[k].sentinel for k in busy]))
+            for k in list(busy):
+                if conns[k] not in ready and procs[k].sentinel not in ready:
+                    continue
+                try:
+                    if not conns[k].poll():  # the sentinel fired, nothing to read: the worker is gone
+                        raise EOFError
+                    i, ok, val = conns[k].recv()
+                except (EOFError, OSError):
+                    procs[k].join(5)
+                    raise DatasetError(
+                        f"a packing worker died ({_signal_name(procs[k].exitcode)}) while packing "
+                        f"{what(jobs[busy[k]])}; nothing was written"
+                    ) from None
+                if not ok:
+                    raise val
+                results[i] = val
+                done += 1
+                del busy[k]
+                on_done()
+                give(k)
+    finally:
+        for c in conns:
+            with contextlib.suppress(OSError, ValueError):
+                c.send(None)
+            c.close()
+        for p in procs:
+            p.join(2)
+            if p.is_alive():
+                p.kill()
+                p.join(2)
+    return results
 
 
 def check_poses(ds: Dataset) -> None:
@@ -250,10 +349,7 @@ def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> Pack
     bar = tqdm(total=len(jobs), desc="packing", unit="img", disable=not opts.progress, leave=False)
     try:
         if opts.workers > 1:
-            with ProcessPoolExecutor(max_workers=opts.workers, initializer=die_with_parent) as ex:
-                for r in ex.map(_process, jobs, chunksize=max(1, len(jobs) // (8 * opts.workers))):
-                    results.append(r)
-                    bar.update()
+            results = map_workers(jobs, opts.workers, bar.update)
         else:
             for j in jobs:
                 results.append(_process(j))

@@ -15,7 +15,6 @@ exporter, ``dynamo=False``, default opset 15 — Sentis documents 7–15), verif
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +30,7 @@ from ksapr.export.report import ExportReport, VariantRow
 from ksapr.export.unity_lint import lint_model
 from ksapr.export.variants import quantize_int8, to_fp16, to_ort_format, variant_row
 from ksapr.export.verify import check_parity, image_files, read_images, session, synthetic_images  # noqa: F401
-from ksapr.io import check_output
+from ksapr.io import check_output, temp_dir_beside
 from ksapr.runtime.apr import META_PREFIX
 from ksapr.timing import interleaved_ms
 
@@ -121,7 +120,7 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
     model, meta, size, rule = cm
     parity_imgs = read_images(o.parity_images, 8) if o.parity_images else synthetic_images(4, o.seed)
     x = np.concatenate([rule.apply(im) for im in parity_imgs])
-    with tempfile.TemporaryDirectory(prefix=".ksapr-export-", dir=out.parent if out.parent.exists() else None) as tmp:
+    with temp_dir_beside(out) as tmp:  # a killed export's is removed by the next export to OUT
         fp32 = os.path.join(tmp, out.name)
         progress(f"exporting {o.arch} ({size[0]}x{size[1]}, opset {o.opset}) …")
         _torch_export(model, x, fp32, o.opset)

@@ -39,6 +39,10 @@ META_KEYS = (
     "output",
 )
 PREPROCESS_RULES = ("resize_short_center_crop", "resize")
+#: Bounds of a model input side and of the resize's short side (pixels): far above any APR's input
+#: (224–480), far below what would cost gigabytes per frame.
+MAX_INPUT_SIDE = 2048
+MAX_SHORT_SIDE = 4096
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,21 @@ class PreprocessRule:
     def __post_init__(self):
         if self.rule not in PREPROCESS_RULES:
             raise ModelExportError(f"unknown preprocessing rule {self.rule!r}; known: {', '.join(PREPROCESS_RULES)}")
+
+        def whole(v) -> bool:
+            return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+        size = self.size
+        if (
+            not isinstance(size, (tuple, list))
+            or len(size) != 2
+            or not all(whole(v) and 1 <= v <= MAX_INPUT_SIDE for v in size)
+        ):
+            raise ModelExportError(f"input size {size!r}: expected two integers in 1..{MAX_INPUT_SIDE}")
+        if not whole(self.short_side) or not 0 <= self.short_side <= MAX_SHORT_SIDE:
+            raise ModelExportError(f"short_side {self.short_side!r}: expected an integer in 0..{MAX_SHORT_SIDE}")
+        object.__setattr__(self, "size", (int(size[0]), int(size[1])))
+        object.__setattr__(self, "short_side", int(self.short_side))
         if self.rule == "resize_short_center_crop" and self.short_side < max(self.size):
             raise ModelExportError(f"short_side {self.short_side} is smaller than the crop {self.size}")
 
@@ -71,9 +90,14 @@ class PreprocessRule:
     def from_json(cls, s: str) -> PreprocessRule:
         try:
             d = json.loads(s)
-            return cls(d["rule"], tuple(int(v) for v in d["size"]), int(d.get("short_side", 0)))
-        except (ValueError, KeyError, TypeError) as e:
-            raise ModelExportError(f"model metadata 'ksapr.preprocess' is malformed: {s!r} ({e})") from None
+            size, short = d["size"], d.get("short_side", 0)
+            if not isinstance(size, list) or not all(type(v) is int for v in size) or type(short) is not int:
+                raise TypeError("size and short_side must be integers")
+            return cls(d["rule"], tuple(size), short)
+        except (ValueError, KeyError, TypeError, OverflowError, RecursionError) as e:
+            raise ModelExportError(f"model metadata 'ksapr.preprocess' is malformed: {s[:200]!r} ({e})") from None
+        except ModelExportError as e:
+            raise ModelExportError(f"model metadata 'ksapr.preprocess' {s[:200]!r}: {e}") from None
 
     def needed_source_size(self) -> tuple[int, int]:
         """(short, long) side a source image needs so this rule only ever shrinks it."""
@@ -153,15 +177,34 @@ def read_model_info(session, path) -> ModelInfo:
         raise ModelExportError(f"{path}: expected one input, found {[i.name for i in ins]}")
     if "pose" not in outs:
         raise ModelExportError(f"{path}: no output named 'pose' (outputs: {outs})")
+    try:
+        rule = PreprocessRule.from_json(m["preprocess"])
+    except ModelExportError as e:
+        raise ModelExportError(f"{path}: {e}") from None
+    check_input_shape(ins[0].shape, rule, path)
     return ModelInfo(
         m.get("architecture", "unknown"),
-        PreprocessRule.from_json(m["preprocess"]),
+        rule,
         m.get("pose_frame", ""),
         m.get("camera_axes", ""),
         ins[0].name,
         "pose",
         m,
     )
+
+
+def check_input_shape(shape, rule: PreprocessRule, path) -> None:
+    """The graph's input must be ``[N, 3, H, W]``; where H and W are fixed they must equal the
+    metadata's input size (a symbolic dimension accepts it)."""
+    shape = list(shape or [])
+    if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
+        raise ModelExportError(f"{path}: the graph's input is {shape}, expected [N, 3, H, W]")
+    hw = shape[2:]
+    if any(isinstance(v, int) and v != want for v, want in zip(hw, rule.size)):
+        raise ModelExportError(
+            f"{path}: metadata 'ksapr.preprocess' says input {list(rule.size)}, the graph takes {hw}; "
+            "re-export the model (ksapr-export model)"
+        )
 
 
 class OnnxApr:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -21,8 +23,8 @@ from ksapr.cli_util import (
     schedule_arg,
 )
 from ksapr.datasets import outside_root
-from ksapr.errors import KsaprError
-from ksapr.io import check_output, read_text_bounded
+from ksapr.errors import KsaprError, OutputPathError
+from ksapr.io import KEPT_HEADER, check_output, read_text_bounded
 from ksapr.posefile import PoseSet, read_poses, write_poses
 from ksapr.runtime.evaluate import evaluate
 
@@ -196,10 +198,17 @@ def run_main(argv=None) -> int:
     a = _run_parser().parse_args(argv)
     inputs = (a.db, a.model, a.pred, a.gt, a.list)
     check_output(a.out, "jsonl", inputs, "--out")  # before any work: never clobber what is not ours
-    check_output(a.kept, "posefile", (*inputs, a.out), "--kept")
+    check_output(a.kept, "kept", (*inputs, a.out), "--kept")
     if a.out and a.kept and Path(a.out).absolute() == Path(a.kept).absolute():
         raise KsaprError("--out and --kept name the same file")
     frames, gt = _frames(a)
+    if a.kept:  # the pose format cannot hold such a name: say so now, not after the whole run
+        spaced = [n for n, _ in frames if any(c.isspace() for c in n)]
+        if spaced:
+            raise KsaprError(
+                f"--kept {a.kept}: {len(spaced)} frame name(s) contain white space (e.g. {spaced[0]!r}), "
+                "which the pose file format cannot hold; rename them or drop --kept"
+            )
     opts = SelectorOptions(
         database=a.db,
         model=a.model,
@@ -215,11 +224,14 @@ def run_main(argv=None) -> int:
     )
     results = []
     interrupted = 0  # exit code of an interruption (130 Ctrl-C, 143 SIGTERM)
+    write_error: OSError | None = None  # disk full (or the like): what was written is kept, as on Ctrl-C
     with contextlib.ExitStack() as stack:
         sel = stack.enter_context(KeyframeSelector(opts))
-        # The JSON lines go to a temp file renamed into place at the end — also after Ctrl-C.
-        # entered after the temp path, so the file is closed before the rename
-        fh = stack.enter_context(open(stack.enter_context(atomic_path(a.out)), "w")) if a.out else None
+        # The JSON lines go to a temp file renamed into place at the end — also after Ctrl-C or a
+        # failed write.  Unbuffered: a line is on disk (in the temp file) once written, and a failed
+        # write leaves nothing in a buffer to fail again at close.
+        fh = stack.enter_context(open(stack.enter_context(atomic_path(a.out)), "wb", buffering=0)) if a.out else None
+        good = 0  # bytes of whole lines in the temp file
         try:
             for name, path in tqdm(frames, desc=f"ksapr-run {a.mode}", unit="frame", disable=a.quiet or a.json):
                 try:
@@ -228,13 +240,31 @@ def run_main(argv=None) -> int:
                     r = FrameResult(name, False, Reason.BAD_IMAGE, error=f"internal: {type(e).__name__}: {e}")
                 results.append(r)
                 if fh:
-                    fh.write(json.dumps(r.to_dict()) + "\n")
-                    fh.flush()  # a finished frame is on disk (in the temp file) at once
+                    try:
+                        _write_all(fh, (json.dumps(r.to_dict()) + "\n").encode())
+                    except OSError as e:
+                        write_error = e
+                        os.ftruncate(fh.fileno(), good)  # drop the partial line; shrinking needs no space
+                        break
+                    good = fh.tell()
         except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: keep what was written
             interrupted = 143 if isinstance(e, Terminated) else 130
+    if write_error is not None:
+        results = results[:-1]  # the frame whose line could not be written is not kept anywhere
     if a.kept:
         kept = [r for r in results if r.keyframe]
-        write_poses(a.kept, PoseSet([r.name for r in kept], [r.t for r in kept], [r.q for r in kept], a.kept))
+        try:
+            write_poses(
+                a.kept, PoseSet([r.name for r in kept], [r.t for r in kept], [r.q for r in kept], a.kept), KEPT_HEADER
+            )
+        except OSError as e:
+            raise OutputPathError(f"--kept {a.kept}: cannot be written ({e.strerror or e})") from None
+    if write_error is not None:
+        n = len(results)
+        raise OutputPathError(
+            f"--out {a.out}: writing failed after {n} frame(s) ({write_error.strerror or write_error}); "
+            f"the {n} finished line(s) are kept in {a.out}"
+        )
     summary = summarize(results, gt)
     summary.mode, summary.d_th, summary.gamma, summary.ratio = a.mode, sel.d_th, sel.gamma, sel.ratio
     summary.interrupted = bool(interrupted)
@@ -244,6 +274,15 @@ def run_main(argv=None) -> int:
     else:
         _print_run_summary(s)
     return interrupted
+
+
+def _write_all(fh, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        n = fh.write(view)
+        if not n:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        view = view[n:]
 
 
 def _print_run_summary(s: dict) -> None:
