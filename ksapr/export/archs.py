@@ -9,6 +9,7 @@ and how the dataset family (``layout``) matters to it.  ``register_arch`` adds o
 from __future__ import annotations
 
 import importlib
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -162,16 +163,32 @@ def custom_arch(spec: str, output: str | None, input_size, preprocess_rule: str)
     if size[0] < 8 or size[1] < 8:
         raise ModelExportError(f"input size {size} is too small")
     mod, _, fn = spec.partition(":")
+    if not re.fullmatch(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*", mod) or not re.fullmatch(r"[A-Za-z_]\w*", fn):
+        raise ModelExportError(f"custom model {spec!r}: expected 'my.module:factory' (a module and a callable in it)")
     try:
         factory = getattr(importlib.import_module(mod), fn)
-    except (ImportError, AttributeError) as e:
-        raise ModelExportError(f"cannot import custom model factory {spec!r} ({e})") from None
+    except Exception as e:  # ImportError, AttributeError, or whatever the module raises at import
+        raise ModelExportError(f"cannot import custom model factory {spec!r} ({type(e).__name__}: {e})") from None
+    if not callable(factory):
+        raise ModelExportError(f"custom model factory {spec!r} is a {type(factory).__name__}, not a callable")
+
+    def build(layout, scene_index):
+        import torch
+
+        try:
+            net = factory()
+        except Exception as e:
+            raise ModelExportError(f"custom model factory {spec}() failed ({type(e).__name__}: {e})") from None
+        if not isinstance(net, torch.nn.Module):
+            raise ModelExportError(f"custom model factory {spec}() returned a {type(net).__name__}, not a torch module")
+        return net, None
+
     return ArchSpec(
         spec,
         output,
         False,
         f"custom {spec}",
-        lambda layout, scene_index: (factory(), None),
+        build,
         preprocess_rule=preprocess_rule,
         input_size=size,
     )

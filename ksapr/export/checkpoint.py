@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 from ksapr.errors import ModelExportError
@@ -18,7 +19,9 @@ def load_checkpoint(path: str) -> dict:
     if not p.is_file():
         raise ModelExportError(f"{p}: is not a regular file (a folder, FIFO or device); expected a checkpoint")
     try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's own warnings (sparse layouts, …) are not the user's line
+            warnings.simplefilter("ignore")
+            obj = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle errors of many kinds
         raise ModelExportError(
             f"{p}: cannot load as a torch checkpoint ({type(e).__name__}: {str(e)[:200]}); "
@@ -28,8 +31,17 @@ def load_checkpoint(path: str) -> dict:
         if isinstance(obj, dict) and isinstance(obj.get(key), dict):
             obj = obj[key]
             break
-    if not isinstance(obj, dict) or not all(hasattr(v, "shape") for v in obj.values()):
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
         raise ModelExportError(f"{p}: does not contain a state dict of tensors")
+    bad_keys = [k for k in obj if not isinstance(k, str)]
+    if bad_keys:
+        raise ModelExportError(f"{p}: state dict keys must be parameter names (strings), found {bad_keys[:3]!r}")
+    odd = [k for k, v in obj.items() if v.layout != torch.strided or v.is_quantized or v.is_complex()]
+    if odd:
+        raise ModelExportError(
+            f"{p}: {len(odd)} tensor(s) are sparse, quantized or complex (e.g. {odd[0]!r}: {obj[odd[0]].layout}); "
+            "an APR checkpoint holds dense real weights — save model.state_dict() of the float model"
+        )
     if obj and all(k.startswith("module.") for k in obj):
         obj = {k[len("module.") :]: v for k, v in obj.items()}
     return obj

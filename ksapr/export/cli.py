@@ -50,6 +50,9 @@ def _add_db(sub):
     p.add_argument("--workers", type=int, default=1, help="worker processes for image packing")
     p.add_argument("--strict", action="store_true", help="a listed image file that is missing is an error")
     p.add_argument("--allow-missing", action="store_true", help="with --poses: drop images without a pose")
+    p.add_argument(
+        "--allow-outside-root", action="store_true", help="accept listed images outside the dataset folder"
+    )
     add_json(p, "the summary")
     add_quiet(p)
 
@@ -225,7 +228,8 @@ def run_db(a) -> int:
 
     if (a.dataset is None) == (a.dataset_pos is None):
         raise KsaprError("give the dataset folder once: --dataset DIR (or as the first argument)")
-    ds = load_dataset(a.dataset or a.dataset_pos, a.layout, a.split, a.poses, a.strict, a.allow_missing)
+    ds = load_dataset(a.dataset or a.dataset_pos, a.layout, a.split, a.poses, a.strict, a.allow_missing,
+                      allow_outside_root=a.allow_outside_root)  # fmt: skip
     if a.pose_frame:
         ds.pose_frame = a.pose_frame
     if a.camera_axes:

@@ -98,17 +98,64 @@ class BundleVerification:
         return {**asdict(self), "ok": self.ok}
 
 
-def _model_and_db(model: str, db_path: str):
+def _load_onnx(model: str, load_external_data: bool = False):
+    """The ONNX protobuf of ``model``, or :class:`BundleError` in one line (an ORT-format file — the
+    kit's own ``--ort`` output — is named as such)."""
     import onnx
 
+    from ksapr.io import _head
+
+    try:
+        if _head(Path(model), 8)[4:8] == b"ORTM":
+            raise BundleError(
+                f"{model}: an ORT-format model (ksapr-export model --ort); a bundle takes the .onnx it was "
+                "converted from (Unity's Inference Engine imports ONNX)"
+            )
+        return onnx.load(str(model), load_external_data=load_external_data)
+    except KsaprError:
+        raise
+    except Exception as e:  # protobuf DecodeError, a missing external data file, …
+        raise BundleError(f"{model}: not a readable ONNX model ({type(e).__name__}: {str(e)[:200]})") from None
+
+
+def external_data_files(m) -> list[str]:
+    """The external-data locations (relative paths) the model's tensors name."""
+    from onnx.external_data_helper import _get_all_tensors, uses_external_data
+
+    out = []
+    for t in _get_all_tensors(m):
+        if uses_external_data(t):
+            loc = {e.key: e.value for e in t.external_data}.get("location", "")
+            if loc not in out:
+                out.append(loc)
+    return out
+
+
+def copy_model(model: str, dest: Path) -> None:
+    """``model`` as one self-contained ``dest``: a model with external data gets its tensors inlined
+    (the bundle then carries them, under the 2 GB protobuf limit), else it is copied byte for byte."""
+    import onnx
+
+    m = _load_onnx(model)
+    if not external_data_files(m):
+        shutil.copyfile(model, dest)
+        return
+    full = _load_onnx(model, load_external_data=True)  # onnx refuses data outside the model's folder
+    if full.ByteSize() >= 2**31 - 1:
+        raise BundleError(f"{model}: with its external data the model exceeds ONNX's 2 GB single-file limit")
+    onnx.save(full, str(dest))
+
+
+def _model_and_db(model: str, db_path: str):
     from ksapr.export.unity_lint import lint_model
     from ksapr.runtime.apr import OnnxApr
     from ksapr.runtime.database import open_database
 
+    m = _load_onnx(model)
     apr = OnnxApr(model)
     db = open_database(db_path)
     db.verify()
-    lint = lint_model(onnx.load(str(model), load_external_data=False))
+    lint = lint_model(m)
     return apr, db, lint
 
 
@@ -208,7 +255,7 @@ def build_bundle(
         scripts = tmp / "Assets" / "KSAPR" / "Scripts"
         assets.mkdir(parents=True)
         scripts.mkdir(parents=True)
-        shutil.copyfile(model, assets / "model.onnx")
+        copy_model(model, assets / "model.onnx")  # with its external data, if it has any
         (assets / "database.ksdb").write_bytes(db.raw_bytes())  # exactly the bytes that were verified
         for name in SCRIPTS:
             (scripts / name).write_text(render_script(name, values))
