@@ -9,6 +9,7 @@ import math
 import signal
 import sys
 import threading
+import warnings
 
 from ksapr.errors import KsaprError
 
@@ -24,6 +25,10 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"warning: {message}\n"
+
+
 def cli_entry(fn):
     """Wrap a ``main(argv) -> int`` so user errors print one line (exit 2), never a traceback.
 
@@ -32,6 +37,7 @@ def cli_entry(fn):
 
     @functools.wraps(fn)
     def wrapper(argv=None):
+        warnings.formatwarning = _one_line_warning  # a warning is one "warning: …" line, no source echo
         old = None
         if threading.current_thread() is threading.main_thread():
             old = signal.signal(signal.SIGTERM, _on_sigterm)

@@ -116,3 +116,66 @@ HOSTILE_DBS = {
     "position_inf": {"positions": np.array([[np.inf, 0, 0]] * 3)},
     "rotation_zero": {"rotations": np.zeros((3, 4))},
 }
+
+
+# -- bundle code that would do something if it ran ---------------------------------------------------
+def payload(cs: str, cls_open: str, marker: Path) -> str:
+    """``cs`` with a static constructor inserted after ``cls_open`` that writes ``marker``: proof that
+    the code ran (a verifier must never run it)."""
+    ctor = cls_open.split("class ", 1)[1].split()[0]
+    inject = f'\n        static {ctor}() {{ System.IO.File.WriteAllText("{marker}", "ran"); }}\n'
+    assert cls_open in cs
+    return cs.replace(cls_open, cls_open + inject, 1)
+
+
+READER_OPEN = "public sealed class KsAprDatabase\n    {"
+RETRIEVAL_OPEN = "public static class KsAprRetrieval\n    {"
+
+
+def reseal(bundle: Path) -> None:
+    """Rewrite the bundle's manifest so every file's size and sha256 match again (an attacker who
+    regenerates the manifest after changing the code)."""
+    import hashlib
+
+    m = next(bundle.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
+    man = json.loads(m.read_text())
+    man["files"] = {
+        rel: {"bytes": (bundle / rel).stat().st_size, "sha256": hashlib.sha256((bundle / rel).read_bytes()).hexdigest()}
+        for rel in sorted(p.relative_to(bundle).as_posix() for p in bundle.rglob("*") if p.is_file() and p != m)
+    }
+    m.write_text(json.dumps(man, indent=1))
+
+
+# -- thread-split cache files of every wrong shape ------------------------------------------------------
+def split_cache_shapes(key: str) -> dict:
+    """name → bytes of a ``thread_splits.json`` that must be ignored (with a warning) and rewritten."""
+    ok = {"ort": 1, "cv": 1, "schedule": "overlap", "candidates_ms": {}}
+
+    def doc(entry=None, **top):
+        d = {"version": 2, "hashes": {}, "entries": {key: ok if entry is None else entry}}
+        d.update(top)
+        return json.dumps(d).encode()
+
+    return {
+        "top_list": b"[]",
+        "top_number": b"5",
+        "not_json": b"{oops",
+        "non_utf8": b'{"version": 2, "x": "\xe9"}',
+        "deep_nesting": b"[" * 100000 + b"]" * 100000,
+        "version_wrong": doc(version=1),
+        "entries_list": doc(entries=[1, 2]),
+        "hashes_list": doc(hashes=[1]),
+        "hashes_not_hex": doc(hashes={"m": "../../etc"}),
+        "entry_number": doc(entry=7),
+        "entry_missing_ort": doc(entry={"cv": 1, "schedule": "overlap"}),
+        "ort_string": doc(entry={**ok, "ort": "1"}),
+        "ort_float": doc(entry={**ok, "ort": 1.0}),
+        "ort_bool": doc(entry={**ok, "ort": True}),
+        "ort_5000": doc(entry={**ok, "ort": 5000}),
+        "cv_zero": doc(entry={**ok, "cv": 0}),
+        "ort_negative": doc(entry={**ok, "ort": -3}),
+        "schedule_bogus": doc(entry={**ok, "schedule": "turbo"}),
+        "candidates_list": doc(entry={**ok, "candidates_ms": [1]}),
+        "candidates_nan": b'{"version": 2, "hashes": {}, "entries": {"' + key.encode() + b'": {"ort": 1, "cv": 1, "schedule": "overlap", "candidates_ms": {"a": NaN}}}}',
+        "larger_budget_split": doc(entry={**ok, "ort": 2, "cv": 2, "schedule": "sequential"}),
+    }  # fmt: skip

@@ -685,3 +685,418 @@ def test_outputs_honour_the_umask(env, tmp_path):
     modes = {stat.S_IMODE(os.stat(tmp_path / "r.jsonl").st_mode), stat.S_IMODE(os.stat(tmp_path / "b").st_mode)}
     readme = stat.S_IMODE(os.stat(tmp_path / "b" / "README.md").st_mode)
     record("faults", "umask_honoured", modes == {0o640, 0o750} and readme == 0o640, f"{modes} {oct(readme)}")
+
+
+# -- G. trust boundaries: bundle code, caches, worker death, shutdown, metadata, matrices, symlinks -------------
+def _mono_ok() -> bool:
+    import shutil
+
+    return all(shutil.which(t) for t in ("mcs", "mono"))
+
+
+def _sim_ok() -> bool:
+    import shutil
+
+    return _mono_ok() and all(shutil.which(t) for t in ("g++", "pkg-config"))
+
+
+def _need(ok: bool, what: str):
+    if not ok:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true but {what} is not installed", pytrace=False)
+        pytest.skip(f"{what} not installed")
+
+
+def _tamper_reader(b: Path, marker: Path, reseal_after: bool) -> None:
+    from hostile import READER_OPEN, payload, reseal
+
+    p = next(b.rglob("KsAprDatabase.cs"))
+    p.write_text(payload(p.read_text(), READER_OPEN, marker))
+    if reseal_after:
+        reseal(b)
+
+
+def _tamper_retrieval(b: Path, marker: Path, reseal_after: bool) -> None:
+    from hostile import RETRIEVAL_OPEN, payload, reseal
+
+    p = next(b.rglob("KsAprRetrieval.cs"))
+    p.write_text(payload(p.read_text(), RETRIEVAL_OPEN, marker))
+    if reseal_after:
+        reseal(b)
+
+
+def _tamper_reader_and_params(b: Path, marker: Path, reseal_after: bool) -> None:
+    _tamper_reader(b, marker, False)
+    _edit(b, lambda m: {**m, "params": {**m["params"], "gamma": 99}})  # a manifest check fails, files reseal
+    if reseal_after:
+        from hostile import reseal
+
+        reseal(b)
+
+
+BUNDLE_CODE_CASES = {
+    # name: (tamper, reseal the manifest afterwards)
+    "reader_payload_manifest_stale": (_tamper_reader, False),
+    "reader_payload_manifest_resealed": (_tamper_reader, True),
+    "reader_payload_and_params_tampered": (_tamper_reader_and_params, True),
+    "retrieval_payload_manifest_resealed": (_tamper_retrieval, True),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLE_CODE_CASES))
+def test_verify_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_path, capsys, name):
+    _need(_mono_ok(), "mono")
+    b = _copy_bundle(env, tmp_path)
+    marker = tmp_path / "ran.txt"
+    tamper, reseal_after = BUNDLE_CODE_CASES[name]
+    tamper(b, marker, reseal_after)
+    call(export_main, ["unity", "--verify", b], capsys, "bundle code", f"verify_{name}")
+    record("bundle code", f"verify_{name}_not_executed", not marker.exists(), "the bundle's C# ran")
+    if "reader" in name and reseal_after and "params" not in name:
+        capsys.readouterr()
+        export_main(["unity", "--verify", str(b), "--json"])
+        r = json.loads(capsys.readouterr().out)
+        record(
+            "bundle code",
+            f"verify_{name}_says_modified",
+            "modified reader, not run" in r["device_reader"],
+            r["device_reader"],
+        )
+
+
+@pytest.mark.parametrize("name", ["reader_payload_manifest_resealed", "retrieval_payload_manifest_resealed",
+                                  "reader_payload_manifest_stale"])  # fmt: skip
+def test_simulate_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_path, capsys, name):
+    _need(_sim_ok(), "mono, g++, pkg-config")
+    b = _copy_bundle(env, tmp_path)
+    marker = tmp_path / "ran.txt"
+    tamper, reseal_after = BUNDLE_CODE_CASES[name]
+    tamper(b, marker, reseal_after)
+    argv = ["unity", "--simulate", b, "--pred", env["pred"], "--image-root", env["root"]]
+    call(export_main, argv, capsys, "bundle code", f"simulate_{name}")
+    record("bundle code", f"simulate_{name}_not_executed", not marker.exists(), "the bundle's C# ran")
+
+
+SYMLINK_CASES = {
+    "folder_link_to_etc": lambda b: (b / "Assets" / "etclink").symlink_to("/etc"),
+    "folder_link_deep": lambda b: (b / "Assets/KSAPR/Scripts/more").symlink_to("/usr/share"),
+    "dangling_link": lambda b: (b / "Assets" / "gone").symlink_to(b / "nothing-here"),
+    "link_to_own_file": lambda b: (b / "Assets" / "readme2").symlink_to(b / "README.md"),
+    "link_loop": lambda b: (b / "Assets" / "loop").symlink_to(b / "Assets"),
+    "fifo_in_bundle": lambda b: os.mkfifo(b / "Assets" / "pipe"),
+    "listed_folder_link": lambda b: (lambda s: (s.rename(b / "Scripts.real"), s.symlink_to(b / "Scripts.real")))(b / "Assets/KSAPR/Scripts"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(SYMLINK_CASES))
+def test_verify_refuses_links_and_special_files_anywhere(env, tmp_path, capsys, name):
+    b = _copy_bundle(env, tmp_path)
+    SYMLINK_CASES[name](b)
+    call(export_main, ["unity", "--verify", b], capsys, "symlinks", name)
+
+
+def _cache_env(monkeypatch, d: Path) -> Path:
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(d))
+    return d
+
+
+def test_compile_caches_live_in_the_private_cache_and_are_checked(env, tmp_path, capsys, monkeypatch):
+    """Nothing is read from or written to a predictable path of the shared temp folder; a planted or
+    corrupted entry of the private cache is rebuilt (its digest no longer matches), never run."""
+    _need(_mono_ok(), "mono")
+    import tempfile
+
+    c = "caches"
+    cache = _cache_env(monkeypatch, tmp_path / "cache")
+    planted = Path(tempfile.gettempdir()) / "ksapr-device-check"
+    shared_before = sorted(planted.glob("*")) if planted.is_dir() else []
+    call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, "verify_builds_into_private_cache", "ok")
+    exes = sorted(cache.glob("csharp/verify-*.exe"))
+    record(
+        c, "verify_exe_in_private_cache", len(exes) == 1 and (cache / "csharp").stat().st_mode & 0o077 == 0, str(exes)
+    )
+    record(c, "digest_recorded_beside_it", exes and Path(str(exes[0]) + ".sha256").is_file())
+    # The entry is replaced by another program (here: KsAprVerify built from a reader that writes a file).
+    from hostile import READER_OPEN, payload
+
+    from ksapr.unity_bridge.bundle import TEMPLATES
+    from ksapr.unity_bridge.device import compiled_reader
+
+    marker = tmp_path / "ran.txt"
+    evil_src = tmp_path / "KsAprDatabase.cs"
+    evil_src.write_text(payload((TEMPLATES / "KsAprDatabase.cs").read_text(), READER_OPEN, marker))
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "evil-cache"))
+    with compiled_reader(evil_src) as evil_exe:
+        exes[0].write_bytes(evil_exe.read_bytes())
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(cache))
+    out = call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, "verify_with_planted_exe", "ok")
+    record(c, "planted_exe_not_run", not marker.exists() and "C# reader: ok" in out, out[-200:])
+    shared_after = sorted(planted.glob("*")) if planted.is_dir() else []
+    record(c, "nothing_in_shared_tmp", shared_after == shared_before, str(shared_after[-3:]))
+
+
+CACHE_ROOT_CASES = {
+    "group_writable": lambda d: (d.mkdir(), os.chmod(d, 0o770)),
+    "world_writable": lambda d: (d.mkdir(), os.chmod(d, 0o777)),
+    "other_owner": lambda d: (d.mkdir(0o700), os.chown(d, 65534, 65534)),
+    "symlink": lambda d: (d.parent.joinpath("real").mkdir(0o700), d.symlink_to(d.parent / "real")),
+    "a_file": lambda d: d.write_text("x"),
+    "subfolder_world_writable": lambda d: (d.mkdir(0o700), (d / "csharp").mkdir(), os.chmod(d / "csharp", 0o777)),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(CACHE_ROOT_CASES))
+def test_a_cache_folder_that_is_not_private_is_not_used(env, tmp_path, capsys, monkeypatch, name):
+    if name == "other_owner" and os.getuid() != 0:
+        pytest.skip("chown to another user needs root")
+    c = "caches"
+    d = tmp_path / "cache"
+    CACHE_ROOT_CASES[name](d)
+    bad = d / "csharp" if name.startswith("subfolder") else d  # the folder that must not be used
+    before = fingerprint(bad)
+    _cache_env(monkeypatch, d)
+    from ksapr.runtime import KeyframeSelector, SelectorOptions
+
+    if bad == d:  # the thread split's cache is the root itself
+        opts = SelectorOptions(env["db"], model=env["model"], mode="fast", threads=1)
+        with pytest.warns(UserWarning, match="ksapr cache"), KeyframeSelector(opts) as s:
+            r = s.process_file(env["root"] / read_poses(env["pred"]).names[0])
+        record(c, f"root_{name}_not_trusted", fingerprint(bad) == before and r.reason != "bad_image", str(r.reason))
+    if _mono_ok():
+        out = call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, f"{name}_verify_still_ok", "ok")
+        record(c, f"{name}_verify_left_it_alone", fingerprint(bad) == before and "C# reader: ok" in out)
+
+
+def _split_cache(env, tmp_path, monkeypatch) -> tuple[Path, str]:
+    from ksapr.runtime import KeyframeSelector, SelectorOptions
+
+    d = _cache_env(monkeypatch, tmp_path / "cache")
+    with KeyframeSelector(SelectorOptions(env["db"], model=env["model"], mode="fast", threads=1)):
+        pass
+    f = d / "thread_splits.json"
+    (key,) = json.loads(f.read_text())["entries"]
+    return f, key
+
+
+def _split_shapes():
+    from hostile import split_cache_shapes
+
+    return sorted(split_cache_shapes("k")) + ["fifo", "folder", "symlink_to_file", "symlink_dangling", "huge"]
+
+
+@pytest.mark.parametrize("name", _split_shapes())
+def test_thread_split_cache_of_any_shape_is_ignored_and_rewritten(env, tmp_path, monkeypatch, name):
+    from hostile import split_cache_shapes
+
+    from ksapr.runtime import KeyframeSelector, SelectorOptions
+    from ksapr.runtime.threads import candidates, validate_cache
+
+    c = "caches"
+    f, key = _split_cache(env, tmp_path, monkeypatch)
+    f.unlink()
+    target = tmp_path / "precious.txt"
+    target.write_text("keep me")
+    if name == "fifo":
+        os.mkfifo(f)
+    elif name == "folder":
+        f.mkdir()
+        (f / "x").write_text("x")
+    elif name == "symlink_to_file":
+        f.symlink_to(target)
+    elif name == "symlink_dangling":
+        f.symlink_to(tmp_path / "nowhere")
+    elif name == "huge":
+        f.write_bytes(b" " * (5 * 1024 * 1024) + b"{}")
+    else:
+        f.write_bytes(split_cache_shapes(key)[name])
+    try:
+        opts = SelectorOptions(env["db"], model=env["model"], mode="fast", threads=1)
+        with time_limit(CASE_SECONDS), pytest.warns(UserWarning, match="ksapr cache"), KeyframeSelector(opts) as s:
+            split = (s.ort_threads, s.cv_threads, s.split.schedule, s.split.source)
+            r = s.process_file(env["root"] / read_poses(env["pred"]).names[0])
+    except Hang:
+        record(c, f"split_{name}", False, "hang")
+    except BaseException as e:
+        record(c, f"split_{name}", False, f"crash: {type(e).__name__}: {e}")
+    ok = split[:3] in candidates(1) and split[3] == "measured" and r.reason != "bad_image"
+    record(c, f"split_{name}_remeasured_within_budget", ok, str(split))
+    try:
+        fresh = validate_cache(json.loads(f.read_text()))
+        rewritten = fresh["entries"][key]["ort"] == split[0] and not f.is_symlink()
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        rewritten = False
+        fresh = repr(e)
+    record(c, f"split_{name}_rewritten", rewritten, str(fresh)[:200])
+    record(c, f"split_{name}_link_target_untouched", target.read_text() == "keep me")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc children")
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM", "SIGSEGV", "SIGABRT", "SIGBUS", "SIGUSR1"])
+def test_a_dead_worker_fails_the_packing_at_once_naming_image_and_signal(tmp_path, sig):
+    root = make_7scenes(tmp_path / "big", n=60, seqs=(1, 2), train=(1, 2))
+    out = tmp_path / "o.ksdb"
+    cmd = [sys.executable, "-m", "ksapr.export.cli", "db", str(root), "--out", str(out), "--workers", "2", "--quiet"]
+    p = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    kids: set[int] = set()
+    while time.time() < deadline and len(kids) < 2:
+        kids = _children(p.pid)
+        time.sleep(0.02)
+    time.sleep(0.3)  # the workers are packing
+    victim = min(kids)
+    os.kill(victim, getattr(signal, sig))
+    t0 = time.time()
+    try:
+        _, err = p.communicate(timeout=20)
+        took = time.time() - t0
+    except subprocess.TimeoutExpired:
+        p.kill()
+        _, err = p.communicate()
+        record("worker death", f"db_worker_{sig}", False, "hang: no answer within 20 s")
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    ok = p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:") and sig in lines[0]
+    ok &= ".png" in lines[0] and took < 10
+    record("worker death", f"db_worker_{sig}_one_line", ok, f"rc {p.returncode} in {took:.1f} s: {err[-300:]!r}")
+    end = time.time() + 10
+    while time.time() < end and any(_alive(k) for k in kids):
+        time.sleep(0.05)
+    record(
+        "worker death", f"db_worker_{sig}_no_orphans_no_output", not any(_alive(k) for k in kids) and not out.exists()
+    )
+
+
+def _far_frames(env, tmp_path, n_frames: int) -> tuple[Path, Path]:
+    """Big frames (1280×960) and a constant far-away pose: every frame abandons its SIFT."""
+    import cv2
+
+    root = tmp_path / "big"
+    root.mkdir()
+    src = cv2.imread(str(env["root"] / read_poses(env["pred"]).names[0]))
+    big = cv2.resize(src, (1280, 960))
+    for i in range(n_frames):
+        cv2.imwrite(str(root / f"f{i:03d}.jpg"), np.roll(big, 7 * i, axis=1))
+    model = make_pose_onnx(tmp_path / "far.onnx", [100, 100, 100, 1, 0, 0, 0], size=(32, 32))
+    return root, model
+
+
+def test_fast_mode_exits_0_every_time(env, tmp_path):
+    """Abandoned speculations are still inside OpenCV when the run ends: the pool waits (bounded)
+    before the interpreter finalises.  KSAPR_HOSTILE_SHUTDOWN_RUNS (hostile_tally: 20) runs in a row."""
+    runs = int(os.environ.get("KSAPR_HOSTILE_SHUTDOWN_RUNS", "3"))
+    root, model = _far_frames(env, tmp_path, 12)
+    rcs = []
+    for i in range(runs):
+        out = tmp_path / f"r{i}.jsonl"
+        cmd = [sys.executable, "-m", "ksapr.runtime.cli_run", "--db", str(env["db"]), "--model", str(model),
+               "--image-root", str(root), "--out", str(out), "--quiet", "--mode", "fast"]  # fmt: skip
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        rcs.append(r.returncode)
+        n = len(out.read_text().splitlines()) if out.is_file() else 0
+        record(
+            "shutdown",
+            f"fast_run_{i}_exit_0",
+            r.returncode == 0 and n == 12,
+            f"rc {r.returncode}, {n} rows, {r.stderr[-200:]!r}",
+        )
+
+
+def test_api_selector_left_open_still_exits_cleanly(env, tmp_path):
+    """A script that never closes its selector (speculation still running at exit) exits 0 too."""
+    root, model = _far_frames(env, tmp_path, 4)
+    code = (
+        "import sys; from pathlib import Path; from ksapr.runtime import KeyframeSelector, SelectorOptions; "
+        f"s = KeyframeSelector(SelectorOptions({str(env['db'])!r}, model={str(model)!r}, mode='fast')); "
+        f"[s.process_file(p) for p in sorted(Path({str(root)!r}).glob('*.jpg'))]; print('done')"
+    )
+    rcs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120) for _ in range(2)]
+    record("shutdown", "api_unclosed_exit_0", all(r.returncode == 0 and "done" in r.stdout for r in rcs),
+           str([(r.returncode, r.stderr[-200:]) for r in rcs]))  # fmt: skip
+
+
+def _model_with_preprocess(tmp_path: Path, value: str, name: str, graph_size=(32, 32)) -> Path:
+    import onnx
+
+    m = onnx.load(str(make_pose_onnx(tmp_path / f"{name}.src.onnx", [0, 0, 0, 1, 0, 0, 0], size=graph_size)))
+    for e in m.metadata_props:
+        if e.key == "ksapr.preprocess":
+            e.value = value
+    onnx.save(m, str(tmp_path / f"{name}.onnx"))
+    return tmp_path / f"{name}.onnx"
+
+
+METADATA_CASES = {
+    "size_12000": '{"rule": "resize", "size": [12000, 12000]}',
+    "size_zero": '{"rule": "resize", "size": [0, 0]}',
+    "size_negative": '{"rule": "resize", "size": [-32, 32]}',
+    "size_1e300": '{"rule": "resize", "size": [1e300, 32]}',
+    "size_float": '{"rule": "resize", "size": [32.5, 32]}',
+    "size_bool": '{"rule": "resize", "size": [true, 32]}',
+    "size_three": '{"rule": "resize", "size": [32, 32, 3]}',
+    "size_string": '{"rule": "resize", "size": "32x32"}',
+    "size_disagrees_with_graph": '{"rule": "resize", "size": [48, 64]}',
+    "short_side_huge": '{"rule": "resize_short_center_crop", "size": [32, 32], "short_side": 1000000}',
+    "short_side_1e300": '{"rule": "resize_short_center_crop", "size": [32, 32], "short_side": 1e300}',
+    "rule_unknown": '{"rule": "magic", "size": [32, 32]}',
+    "not_an_object": "[32, 32]",
+    "not_json": "{size",
+}
+
+
+@pytest.mark.parametrize("name", sorted(METADATA_CASES))
+def test_model_metadata_is_checked_against_the_graph_and_bounds(env, tmp_path, capsys, name):
+    m = _model_with_preprocess(tmp_path, METADATA_CASES[name], name)
+    out = tmp_path / "o.jsonl"
+    argv = ["--db", env["db"], "--model", m, "--image-root", env["root"], "--out", out, "--quiet"]
+    call(run_main, argv, capsys, "metadata", f"run_{name}")
+    record("metadata", f"run_{name}_nothing_written", not out.exists())
+
+
+def _rot(m: np.ndarray, r: np.ndarray) -> list:
+    m = np.array(m, dtype=np.float64)
+    m[:3, :3] = m[:3, :3] @ r
+    return m.tolist()
+
+
+MATRIX_CASES = {
+    "reflection": np.diag([1.0, 1.0, -1.0]),
+    "point_reflection": -np.eye(3),
+    "scale_5": 5 * np.eye(3),
+    "scale_0.5": 0.5 * np.eye(3),
+    "shear": np.array([[1, 0.8, 0], [0, 1, 0], [0, 0, 1.0]]),
+    "small_shear_0.01": np.array([[1, 0.01, 0], [0, 1, 0], [0, 0, 1.0]]),
+    "anisotropic": np.diag([1.0, 2.0, 1.0]),
+    "rank_deficient": np.diag([1.0, 1.0, 0.0]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MATRIX_CASES))
+def test_pose_matrices_must_be_rotations(tmp_path, capsys, name):
+    c = "matrices"
+    root = _nerf_with(tmp_path, lambda m, r: {**m, "frames": [*m["frames"][:1], {**m["frames"][1], "transform_matrix": _rot(m["frames"][1]["transform_matrix"], MATRIX_CASES[name])}, *m["frames"][2:]]})  # fmt: skip
+    frame = json.loads((root / "transforms.json").read_text())["frames"][1]["file_path"]
+    out = tmp_path / "o.ksdb"
+    call(export_main, ["db", root, "--out", out, "--quiet"], capsys, c, f"nerf_{name}")
+    capsys.readouterr()
+    export_main(["db", str(root), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    record(
+        c, f"nerf_{name}_names_file_and_frame", "transforms.json" in err and "frames[1]" in err and frame in err, err
+    )
+    s7 = make_7scenes(tmp_path / "s7", n=2, seqs=(1, 2), train=(1,))
+    pf = s7 / "seq-01/frame-000001.pose.txt"
+    np.savetxt(pf, np.array(_rot(np.loadtxt(pf), MATRIX_CASES[name])))
+    call(export_main, ["db", s7, "--out", out, "--quiet"], capsys, c, f"7scenes_{name}")
+
+
+def test_real_rotations_within_tolerance_still_pack(tmp_path, capsys):
+    """A rotation with 1e-6 noise (what real datasets hold: the fox capture is within 1.2e-6) packs."""
+    rng = np.random.default_rng(1)
+    root = _nerf_with(tmp_path, lambda m, r: {**m, "frames": [{**f, "transform_matrix": (np.array(f["transform_matrix"]) + np.pad(rng.normal(0, 1e-6, (3, 3)), ((0, 1), (0, 1)))).tolist()} for f in m["frames"]]})  # fmt: skip
+    call(
+        export_main,
+        ["db", root, "--out", tmp_path / "o.ksdb", "--quiet"],
+        capsys,
+        "matrices",
+        "noisy_rotation_packs",
+        "ok",
+    )

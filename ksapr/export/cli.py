@@ -50,9 +50,7 @@ def _add_db(sub):
     p.add_argument("--workers", type=int, default=1, help="worker processes for image packing")
     p.add_argument("--strict", action="store_true", help="a listed image file that is missing is an error")
     p.add_argument("--allow-missing", action="store_true", help="with --poses: drop images without a pose")
-    p.add_argument(
-        "--allow-outside-root", action="store_true", help="accept listed images outside the dataset folder"
-    )
+    p.add_argument("--allow-outside-root", action="store_true", help="accept listed images outside the dataset folder")
     add_json(p, "the summary")
     add_quiet(p)
 

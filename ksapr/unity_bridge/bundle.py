@@ -330,11 +330,15 @@ _PLAIN_VALUE = r"[A-Za-z0-9_.+\-]{0,128}"  # what a rendered placeholder may hol
 
 
 def kit_source(name: str) -> Path | None:
-    """The installed kit's own source file named ``name`` (a basename), or None."""
+    """The installed kit's own source file named ``name`` (a basename, found anywhere under
+    :data:`KIT_SOURCES`), or None."""
     for d in KIT_SOURCES:
         p = d / name
         if p.is_file():
             return p
+        hits = sorted(q for q in d.rglob(name) if q.is_file())
+        if hits:
+            return hits[0]
     return None
 
 
@@ -410,8 +414,11 @@ def check_bundle(path: str, device_reader: bool = True) -> BundleVerification:
     scene_dir = mpath.parent
     rep = BundleVerification(str(root), man["scene"], len(files), bool(man["unity"].get("compatible")))
     rep.problems = tree_problems(root) + _file_problems(root, mpath, files)
-    if rep.problems:  # the files are not what the manifest says: do not run them
-        rep.device_reader = "not run: the bundle's files do not match its manifest"
+    if not rep.problems:  # every C# file must be the kit's own, run or not (Unity compiles them all)
+        rep.problems += [why for rel in sorted(files) if rel.endswith(".cs") and (why := modified_code(root / rel))]
+    if rep.problems:  # the files are not what the manifest says, or not the kit's: do not run them
+        modified = [p for p in rep.problems if p.startswith("KsAprDatabase.cs:")]
+        rep.device_reader = f"error: {modified[0]}" if modified else "not run: the bundle failed its manifest checks"
         return rep
     try:
         apr, db, lint = _model_and_db(str(scene_dir / "model.onnx"), str(scene_dir / "database.ksdb"))
