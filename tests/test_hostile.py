@@ -1100,3 +1100,237 @@ def test_real_rotations_within_tolerance_still_pack(tmp_path, capsys):
         "noisy_rotation_packs",
         "ok",
     )
+
+
+# -- H. the rest of issue 22: recognisers, tracebacks, temporaries, disk full, messages ------------------------
+def test_fifo_in_an_existing_output_is_refused_not_waited_on(env, tmp_path, capsys):
+    c = "reader"
+    out = tmp_path / "out"
+    scene = out / "Assets/StreamingAssets/KSAPR/s"
+    scene.mkdir(parents=True)
+    os.mkfifo(scene / "manifest.json")
+    argv = ["unity", "--model", env["model"], "--db", env["db"], "--out", out]
+    call(export_main, argv, capsys, c, "unity_out_manifest_fifo", protect=[out])
+    demo = tmp_path / "demo"
+    demo.mkdir()
+    os.mkfifo(demo / "summary.json")
+    from ksapr.errors import OutputPathError
+    from ksapr.io import check_output
+
+    try:
+        with time_limit(10):
+            check_output(demo, "demo")
+        record(c, "demo_summary_fifo", False, "accepted")
+    except OutputPathError:
+        record(c, "demo_summary_fifo", True)
+    except Hang:
+        record(c, "demo_summary_fifo", False, "hang")
+
+
+def test_checkpoints_and_architectures_that_used_to_be_tracebacks(env, tmp_path, capsys):
+    torch = pytest.importorskip("torch", reason="torch (ksapr[export]) is needed to export models")
+    c = "options"
+    base = ["model", "ksapr-tiny", "--input-size", 32, 32, "--quiet", "--out", tmp_path / "m.onnx"]
+    torch.save({1: torch.zeros(3)}, tmp_path / "intkeys.pth")
+    torch.save({"w": torch.zeros(3, 3).to_sparse()}, tmp_path / "sparse.pth")
+    torch.save({"w": torch.zeros(2, dtype=torch.complex64)}, tmp_path / "complex.pth")
+    torch.save({"state_dict": {(1, 2): torch.zeros(1)}}, tmp_path / "tuplekeys.pth")
+    for n in ("intkeys", "sparse", "complex", "tuplekeys"):
+        argv = [*base[:2], "--weights", tmp_path / f"{n}.pth", *base[2:]]
+        call(export_main, argv, capsys, c, f"checkpoint_{n}")
+    for spec in ("ksapr:__version__", ":", "ksapr:", ":x", "os:getcwd", "os.path:join", "a b:c", "ksapr.nothing:x"):
+        argv = ["model", spec, "--weights", "random", "--output", "xyzq", "--input-size", 32, 32, "--out", tmp_path / "c.onnx", "--quiet"]  # fmt: skip
+        call(export_main, argv, capsys, c, f"custom_arch_{spec}")
+    ort = tmp_path / "m.ort"
+    ort.write_bytes(b"\x18\x00\x00\x00ORTM" + b"\0" * 200)  # the ORT format's identifier
+    for n, path in (("ort_model", ort), ("garbage_onnx", tmp_path / "g.onnx")):
+        if n == "garbage_onnx":
+            path.write_bytes(b"\x08\x07garbage" * 10)
+        call(
+            export_main,
+            ["unity", "--model", path, "--db", env["db"], "--out", tmp_path / f"b_{n}"],
+            capsys,
+            c,
+            f"unity_{n}",
+        )
+
+
+def test_external_data_models_are_bundled_with_their_data(env, tmp_path, capsys):
+    import onnx
+
+    c = "output paths"
+    m = onnx.load(str(env["model"]))
+    (tmp_path / "ext").mkdir()
+    onnx.save(m, str(tmp_path / "ext/m.onnx"), save_as_external_data=True, location="m.data", size_threshold=0)
+    out = tmp_path / "b"
+    call(export_main, ["unity", "--model", tmp_path / "ext/m.onnx", "--db", env["db"], "--out", out], capsys, c, "bundle_external_data", "ok")  # fmt: skip
+    call(export_main, ["unity", "--verify", out], capsys, c, "bundle_external_data_verifies", "ok")
+    bm = next(out.rglob("model.onnx"))
+    from ksapr.unity_bridge.bundle import external_data_files
+
+    record(c, "bundled_model_self_contained", not external_data_files(onnx.load(str(bm), load_external_data=False)))
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_temporaries_are_recognisable_and_cleaned_by_the_next_run(env, tmp_path, capsys, monkeypatch):
+    import tempfile
+
+    c = "faults"
+    dead = _dead_pid()
+    base = Path(tempfile.gettempdir())
+    stale = base / f"ksapr-sim.{dead}.abcd"
+    stale.mkdir()
+    (stale / "0.f32").write_bytes(b"x")
+    live = base / f"ksapr-sim.{os.getppid()}.live"
+    live.mkdir()
+    foreign = None
+    if os.getuid() == 0:
+        foreign = base / f"ksapr-sim.{dead}.foreign"
+        foreign.mkdir()
+        os.chown(foreign, 65534, 65534)
+    from ksapr.cache import temp_dir
+
+    with temp_dir("test"):
+        pass
+    record(c, "stale_sim_temp_removed", not stale.exists())
+    record(c, "live_run_temp_kept", live.is_dir())
+    live.rmdir()
+    if foreign is not None:
+        record(c, "other_users_temp_kept", foreign.is_dir())
+        foreign.rmdir()
+    # model export: its scratch folder is .OUT.ksapr-tmp.PID.*, removed by the next export to OUT
+    if __import__("importlib").util.find_spec("torch") is not None:
+        out = tmp_path / "m.onnx"
+        left = tmp_path / f".m.onnx.ksapr-tmp.{dead}.xyz"
+        left.mkdir()
+        (left / "m.onnx").write_bytes(b"half")
+        argv = ["model", "ksapr-tiny", "--weights", "random", "--input-size", 32, 32, "--out", out, "--quiet"]
+        call(export_main, argv, capsys, c, "model_export_after_a_killed_one", "ok")
+        record(c, "killed_model_export_temp_removed", not left.exists() and out.is_file())
+    # --out . (the current folder) is refused in one line and leaves nothing behind
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    call(export_main, ["unity", "--model", env["model"], "--db", env["db"], "--out", "."], capsys, c, "unity_out_dot")
+    record(c, "unity_out_dot_leaves_nothing", sorted(p.name for p in tmp_path.iterdir() if "ksapr" in p.name) == [])
+
+
+def test_atomic_dir_keeps_the_previous_output_recoverable(env, tmp_path, capsys):
+    import shutil
+
+    from ksapr.io import OLD_TAG, atomic_dir, clean_stale_temps
+
+    c = "faults"
+    out = tmp_path / "b"
+    shutil.copytree(env["bundle"], out)
+    prev = fingerprint(out)
+    # killed between the two renames of the fallback path: the previous output sits in .b.ksapr-old.PID.*/x
+    old = tmp_path / f".b{OLD_TAG}.{_dead_pid()}.q"
+    old.mkdir()
+    out.rename(old / "x")
+    clean_stale_temps(out)
+    record(c, "killed_between_renames_previous_restored", fingerprint(out) == prev and not old.exists())
+    # a refused next run (bad model) does not delete it either
+    old.mkdir()
+    out.rename(old / "x")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"junk")
+    call(export_main, ["unity", "--model", bad, "--db", env["db"], "--out", out], capsys, c, "refused_run_after_kill")
+    record(c, "refused_run_keeps_previous", fingerprint(old / "x") == prev or fingerprint(out) == prev)
+    shutil.rmtree(old, ignore_errors=True)
+    if not out.exists():
+        shutil.copytree(env["bundle"], out)
+    # the swap itself: the output exists at every instant (one atomic exchange), the old one is gone after
+    seen = []
+    with atomic_dir(out) as tmp:
+        (tmp / "new.txt").write_text("new")
+        seen.append(out.exists())
+    record(c, "exchange_replaces_whole", (out / "new.txt").is_file() and not (out / "README.md").exists() and all(seen))
+    record(c, "exchange_leaves_nothing", sorted(p.name for p in tmp_path.iterdir() if "ksapr" in p.name) == [])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE stands in for a full disk")
+def test_a_full_disk_keeps_what_ctrl_c_keeps(env, tmp_path):
+    import resource
+
+    def small_disk():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, 1500))
+
+    out = tmp_path / "r.jsonl"
+    cmd = [sys.executable, "-m", "ksapr.runtime.cli_run", *map(str, _run_args(env, out, ["--mode", "paper"]))]
+    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=small_disk, timeout=120)
+    rows = out.read_text().splitlines() if out.is_file() else []
+    whole = all(json.loads(x)["name"] for x in rows)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    ok = (
+        r.returncode == 2
+        and len(rows) >= 1
+        and whole
+        and len(lines) == 1
+        and str(out) in lines[0]
+        and "--out" in lines[0]
+    )
+    ok &= not list(tmp_path.glob(".r.jsonl.ksapr-tmp.*"))
+    record("faults", "disk_full_keeps_finished_lines", ok, f"rc {r.returncode}, {len(rows)} rows, {r.stderr[-300:]!r}")
+
+
+def test_kept_never_replaces_a_file_it_did_not_write(env, tmp_path, capsys):
+    c = "output paths"
+    mine = tmp_path / "my_poses.txt"
+    mine.write_text("a.png 0 0 0 1 0 0 0\n")  # a valid pose file, but not ksapr-run's --kept
+    argv = [*_run_args(env, tmp_path / "o.jsonl"), "--kept", mine]
+    call(run_main, argv, capsys, c, "kept_onto_users_pose_file", protect=[mine])
+    record(c, "kept_refused_before_work", not (tmp_path / "o.jsonl").exists())
+    kept = tmp_path / "kept.txt"
+    call(run_main, [*_run_args(env, tmp_path / "o.jsonl"), "--kept", kept], capsys, c, "kept_first", "ok")
+    call(run_main, [*_run_args(env, tmp_path / "o.jsonl"), "--kept", kept], capsys, c, "kept_over_its_own", "ok")
+    record(c, "kept_readable", read_poses(kept) is not None)
+
+
+def test_one_line_messages(env, tmp_path, capsys):
+    c = "options"
+    # a frame name with a space and --kept: refused before the run, not after it
+    root, pf = _frames_with(env, tmp_path, {})
+    names = read_poses(pf)
+
+    spaced = root / "seq-03" / "with space.png"
+    spaced.write_bytes((root / names.names[0]).read_bytes())
+    lst = tmp_path / "list.txt"
+    lst.write_text("\n".join([*names.names, "seq-03/with space.png"]) + "\n")
+    out = tmp_path / "o.jsonl"
+    argv = ["--db", env["db"], "--model", env["model"], "--list", lst, "--image-root", root, "--out", out, "--kept", tmp_path / "k.txt", "--quiet"]  # fmt: skip
+    call(run_main, argv, capsys, c, "kept_name_with_space_refused_first")
+    record(c, "kept_name_with_space_before_work", not out.exists())
+    # db's outside-root error names a flag db has, and the flag works
+    nerf = _nerf_with(tmp_path, lambda m, r: ((r.parent / "outside.jpg").write_bytes((r / m["frames"][0]["file_path"]).read_bytes()), {**m, "frames": [*m["frames"], {**m["frames"][0], "file_path": "../outside.jpg"}]})[1])  # fmt: skip
+    call(export_main, ["db", nerf, "--out", tmp_path / "o.ksdb", "--quiet"], capsys, c, "db_outside_root")
+    capsys.readouterr()
+    export_main(["db", str(nerf), "--out", str(tmp_path / "o.ksdb"), "--quiet"])
+    msg = capsys.readouterr().err
+    record(c, "db_outside_root_names_its_flag", "--allow-outside-root" in msg, msg)
+    call(export_main, ["db", nerf, "--out", tmp_path / "o.ksdb", "--quiet", "--allow-outside-root"], capsys, c, "db_allow_outside_root", "ok")  # fmt: skip
+    # a tiny but valid quaternion is a rotation, not "zero-norm"
+    pf2 = tmp_path / "tiny.txt"
+    pf2.write_text("a.png 0 0 0 1e-170 0 0 1e-170\n")
+    q = read_poses(pf2).q[0]
+    from ksapr.pose import normalize_quat
+
+    ok = np.allclose(q, [2**-0.5, 0, 0, 2**-0.5]) and np.allclose(
+        normalize_quat([0, 3e-200, 0, 4e-200]), [0, 0.6, 0, 0.8]
+    )
+    record(c, "tiny_quaternion_normalised", ok, str(q))
+    # --simulate's failure is the exception's cause, not its stack
+    from ksapr.unity_bridge.simulate import mono_failure
+
+    trace = ("\nUnhandled Exception:\nSystem.DllNotFoundException: ksapr_cv_shim assembly:<unknown assembly>\n"
+             "  at (wrapper managed-to-native) OpenCVForUnity.CoreModule.Mat.n_Mat()\n  at Sim.Main (System.String[] a)\n"
+             "[ERROR] FATAL UNHANDLED EXCEPTION: System.DllNotFoundException: ksapr_cv_shim assembly:<unknown assembly>\n"
+             + "  at Sim.Step ()\n" * 40)  # fmt: skip
+    m = mono_failure(1, trace)
+    record(c, "simulate_failure_names_the_cause", "DllNotFoundException: ksapr_cv_shim" in m and "\n" not in m, m)

@@ -334,3 +334,94 @@ def test_handoff_without_pool_threads_falls_back_to_the_default_overlap(scene, t
     with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", schedule="handoff")) as s:
         assert s.split.schedule == "overlap" and "hand-off unavailable" in s.split.note
         assert (s.ort_threads, s.cv_threads) == (1, 1) and s._handoff is None
+
+
+def test_the_chosen_split_is_the_fastest_measured(scene, tmp_path, monkeypatch):
+    """choose_split keeps the candidate with the smallest median, whichever it is (each in turn)."""
+    import ksapr.runtime.threads as thr
+
+    _, _, model, _ = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    from ksapr.runtime.apr import OnnxApr
+    from ksapr.runtime.features import FeatureOptions
+
+    cands = [c for c in candidates(2) if c[2] != "handoff"]
+    monkeypatch.setattr(thr, "candidates", lambda threads, handoff=None: cands)
+    for winner in cands:
+        cost = {c: 10.0 + i for i, c in enumerate(cands)}
+        cost[winner] = 1.0
+        seen = {}
+
+        def fake(infer, sift, cv, sched, handoff=None, cost=cost, seen=seen):
+            ort = next(a for a, b, s in cands if b == cv and s == sched)
+            seen[(ort, cv, sched)] = True
+            return cost[(ort, cv, sched)]
+
+        monkeypatch.setattr(thr, "run_schedule", fake)
+        c, _apr, _ = thr.choose_split(
+            model, 2, lambda n, spin: OnnxApr(model, n, spin), FeatureOptions(), use_cache=False
+        )
+        assert (c.ort, c.cv, c.schedule) == winner and c.source == "measured"
+        assert min(c.candidates_ms, key=c.candidates_ms.get) == f"ort{winner[0]}_cv{winner[1]}_{winner[2]}"
+        assert set(seen) == set(cands)  # every candidate measured
+
+
+def test_a_split_cached_for_more_threads_is_never_used_for_fewer(scene, tmp_path, monkeypatch):
+    _, d, model, _ = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", threads=2)) as s:
+        two = s.split
+    import json
+
+    from ksapr.runtime.threads import validate_cache
+
+    cache = validate_cache(json.loads((tmp_path / "cache" / "thread_splits.json").read_text()))
+    assert two.source == "measured" and len(cache["entries"]) == 1
+    with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", threads=1)) as s:
+        one = s.split
+    assert one.source == "measured" and max(one.ort, one.cv) <= 1  # its own entry, measured for 1 thread
+    # the 2-thread entry planted under the 1-thread key is refused (not a candidate of the budget)
+    cache = validate_cache(json.loads((tmp_path / "cache" / "thread_splits.json").read_text()))
+    key1 = next(k for k in cache["entries"] if k.split("|")[4] == "1")  # digest|cpu|count|allowed|threads|…
+    cache["entries"][key1] = {"ort": 2, "cv": 2, "schedule": "sequential", "candidates_ms": {}}
+    (tmp_path / "cache" / "thread_splits.json").write_text(json.dumps(cache))
+    opts = SelectorOptions(d / "s.ksdb", model=model, mode="fast", threads=1)
+    with pytest.warns(UserWarning, match="not a candidate"), KeyframeSelector(opts) as s:
+        again = s.split
+    assert again.source == "measured" and max(again.ort, again.cv) <= 1
+
+
+def test_more_threads_than_cpus_are_measured_never_cached(scene, tmp_path, monkeypatch):
+    from ksapr.runtime.threads import cpus_allowed
+
+    _, d, model, _ = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    n = cpus_allowed() + 1
+    with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", threads=n)) as s:
+        assert s.split.source == "measured"
+    assert not (tmp_path / "cache" / "thread_splits.json").exists()
+
+
+@needs_handoff
+def test_the_sift_threads_affinity_is_restored_after_the_handoff():
+    stop = threading.Event()
+    ids = []
+    helper = threading.Thread(target=lambda: (ids.append(threading.get_native_id()), stop.wait(30)))
+    helper.start()
+    while not ids:
+        time.sleep(0.001)
+    try:
+        pool = SpeculationPool(max_idle=1)
+        h = CoreHandoff(ids, threads=2)
+        state = h.begin()
+        s = pool.submit(handoff_task(lambda: os.sched_getaffinity(0), h, state))
+        during = s.result()
+        h.end(state)
+        time.sleep(0.05)  # the worker is back in the pool
+        after = pool.submit(lambda: (threading.get_native_id(), os.sched_getaffinity(0))).result()
+        assert during == h.sift_cpu  # on SIFT's core while it ran …
+        assert after == (s._tid, h.allowed)  # … the same thread, every allowed CPU again
+        pool.shutdown(5)
+    finally:
+        stop.set()
+        helper.join()

@@ -198,7 +198,10 @@ def simulate(bundle: str, pred: str, image_root: str, mode: str = "fast", dump_n
         rule = PreprocessRule(pre["rule"], tuple(pre["size"]), int(pre.get("short_side", 0)))
         diffs = []
         for k in range(min(dump_n, len(cs))):
-            x = np.fromfile(Path(dump) / f"{k}.f32", dtype=np.float32)
+            f = Path(dump) / f"{k}.f32"
+            if not f.is_file():  # the C# could not read that frame (it is a bad_image there too)
+                continue
+            x = np.fromfile(f, dtype=np.float32)
             img = read_image(Path(image_root) / cs[k]["name"])  # the same decoded pixels
             diffs.append(float(np.abs(x - rule.apply(img).ravel()).max()))
     with KeyframeSelector(SelectorOptions(db, predictions=poses, mode=mode)) as sel:
