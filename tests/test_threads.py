@@ -4,6 +4,7 @@ blocks the next frame (warm pool threads), and the camera-like frame source."""
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 import threading
 import time
@@ -425,3 +426,31 @@ def test_the_sift_threads_affinity_is_restored_after_the_handoff():
     finally:
         stop.set()
         helper.join()
+
+
+def test_no_speculation_thread_outlives_the_interpreter(scene, tmp_path):
+    """A selector never closed, its last SIFT still running at exit: the pool's exit hook waits for it
+    (bounded) and ends every pool thread before the interpreter finalises.  Checked by an exit hook
+    registered before ksapr is imported (exit hooks run last-registered first)."""
+    root, d, model, test = scene
+    far = test.subset(range(len(test)))
+    far.t = far.t + 100.0
+    write_poses(tmp_path / "far.txt", far)
+    code = f"""
+import atexit, threading, time
+def check():
+    alive = [t for t in threading.enumerate() if t.name == "ksapr-sift" and t.is_alive()]
+    print("alive at exit:", len(alive), flush=True)
+atexit.register(check)
+from ksapr.runtime import KeyframeSelector, SelectorOptions
+s = KeyframeSelector(SelectorOptions({str(d / "s.ksdb")!r}, model={str(model)!r}, predictions={str(tmp_path / "far.txt")!r},
+                                     mode="fast", ort_threads=1, cv_threads=1))
+real = s._query_features
+s._query_features = lambda src, tm: (time.sleep(1.0), real(src, tm))[1]
+r = s.process_file({str(root / test.names[0])!r}, {test.names[0]!r})
+print(r.reason, flush=True)
+"""
+    env = {**os.environ, "KSAPR_CACHE_DIR": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr[-500:]
+    assert "no_candidate" in r.stdout and "alive at exit: 0" in r.stdout, r.stdout
