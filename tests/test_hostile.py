@@ -751,7 +751,7 @@ def test_verify_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_path,
     tamper, reseal_after = BUNDLE_CODE_CASES[name]
     tamper(b, marker, reseal_after)
     call(export_main, ["unity", "--verify", b], capsys, "bundle code", f"verify_{name}")
-    record("bundle code", f"verify_{name}_not_executed", not marker.exists(), "the bundle's C# ran")
+    record("bundle code", f"verify_{name}_not_executed", not marker.exists(), "code execution: the bundle's C# ran")
     if "reader" in name and reseal_after and "params" not in name:
         capsys.readouterr()
         export_main(["unity", "--verify", str(b), "--json"])
@@ -764,6 +764,25 @@ def test_verify_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_path,
         )
 
 
+def test_no_bundle_code_runs_before_every_manifest_check_passed(env, tmp_path, capsys):
+    """The code is the kit's own, but the bundle fails a manifest check: the reader is not run, and
+    --simulate refuses before compiling anything."""
+    c = "bundle code"
+    b = _copy_bundle(env, tmp_path)
+    (b / "Assets" / "stray.txt").write_text("x")
+    capsys.readouterr()
+    rc = export_main(["unity", "--verify", str(b), "--json"])
+    r = json.loads(capsys.readouterr().out)
+    record(
+        c,
+        "verify_failed_manifest_reader_not_run",
+        rc == 2 and r["device_reader"].startswith("not run"),
+        r["device_reader"],
+    )
+    argv = ["unity", "--simulate", b, "--pred", env["pred"], "--image-root", env["root"]]
+    call(export_main, argv, capsys, c, "simulate_failed_manifest_refused")
+
+
 @pytest.mark.parametrize("name", ["reader_payload_manifest_resealed", "retrieval_payload_manifest_resealed",
                                   "reader_payload_manifest_stale"])  # fmt: skip
 def test_simulate_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_path, capsys, name):
@@ -774,7 +793,7 @@ def test_simulate_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_pat
     tamper(b, marker, reseal_after)
     argv = ["unity", "--simulate", b, "--pred", env["pred"], "--image-root", env["root"]]
     call(export_main, argv, capsys, "bundle code", f"simulate_{name}")
-    record("bundle code", f"simulate_{name}_not_executed", not marker.exists(), "the bundle's C# ran")
+    record("bundle code", f"simulate_{name}_not_executed", not marker.exists(), "code execution: the bundle's C# ran")
 
 
 SYMLINK_CASES = {
@@ -830,7 +849,8 @@ def test_compile_caches_live_in_the_private_cache_and_are_checked(env, tmp_path,
         exes[0].write_bytes(evil_exe.read_bytes())
     monkeypatch.setenv("KSAPR_CACHE_DIR", str(cache))
     out = call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, "verify_with_planted_exe", "ok")
-    record(c, "planted_exe_not_run", not marker.exists() and "C# reader: ok" in out, out[-200:])
+    record(c, "planted_exe_not_run", not marker.exists(), "code execution: the planted executable ran")
+    record(c, "planted_exe_rebuilt_reader_ok", "C# reader: ok" in out, out[-200:])
     shared_after = sorted(planted.glob("*")) if planted.is_dir() else []
     record(c, "nothing_in_shared_tmp", shared_after == shared_before, str(shared_after[-3:]))
 
@@ -953,6 +973,7 @@ def test_a_dead_worker_fails_the_packing_at_once_naming_image_and_signal(tmp_pat
         p.kill()
         _, err = p.communicate()
         record("worker death", f"db_worker_{sig}", False, "hang: no answer within 20 s")
+        took = float("inf")
     lines = [ln for ln in err.splitlines() if ln.strip()]
     ok = p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:") and sig in lines[0]
     ok &= ".png" in lines[0] and took < 10
@@ -1013,10 +1034,15 @@ def test_api_selector_left_open_still_exits_cleanly(env, tmp_path):
            str([(r.returncode, r.stderr[-200:]) for r in rcs]))  # fmt: skip
 
 
-def _model_with_preprocess(tmp_path: Path, value: str, name: str, graph_size=(32, 32)) -> Path:
+def _model_with_preprocess(tmp_path: Path, value: str, name: str, dynamic: bool = True) -> Path:
+    """The tiny constant model with ``ksapr.preprocess`` = ``value``; ``dynamic``: its input's H and W
+    symbolic (then only the bounds can refuse a size)."""
     import onnx
 
-    m = onnx.load(str(make_pose_onnx(tmp_path / f"{name}.src.onnx", [0, 0, 0, 1, 0, 0, 0], size=graph_size)))
+    m = onnx.load(str(make_pose_onnx(tmp_path / f"{name}.src.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32))))
+    if dynamic:
+        for d, label in zip(m.graph.input[0].type.tensor_type.shape.dim[2:], ("H", "W")):
+            d.dim_param = label
     for e in m.metadata_props:
         if e.key == "ksapr.preprocess":
             e.value = value
@@ -1044,7 +1070,7 @@ METADATA_CASES = {
 
 @pytest.mark.parametrize("name", sorted(METADATA_CASES))
 def test_model_metadata_is_checked_against_the_graph_and_bounds(env, tmp_path, capsys, name):
-    m = _model_with_preprocess(tmp_path, METADATA_CASES[name], name)
+    m = _model_with_preprocess(tmp_path, METADATA_CASES[name], name, dynamic=name != "size_disagrees_with_graph")
     out = tmp_path / "o.jsonl"
     argv = ["--db", env["db"], "--model", m, "--image-root", env["root"], "--out", out, "--quiet"]
     call(run_main, argv, capsys, "metadata", f"run_{name}")
@@ -1159,16 +1185,26 @@ def test_external_data_models_are_bundled_with_their_data(env, tmp_path, capsys)
     import onnx
 
     c = "output paths"
-    m = onnx.load(str(env["model"]))
+    from onnx import numpy_helper
+
+    m = onnx.load(str(make_pose_onnx(tmp_path / "busy.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32), busy=1)))
+    for t in m.graph.initializer:  # raw_data: what external data is made of
+        t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t), t.name))
     (tmp_path / "ext").mkdir()
-    onnx.save(m, str(tmp_path / "ext/m.onnx"), save_as_external_data=True, location="m.data", size_threshold=0)
+    onnx.save(m, str(tmp_path / "ext/m.onnx"), save_as_external_data=True, location="m.data", size_threshold=256)
     out = tmp_path / "b"
     call(export_main, ["unity", "--model", tmp_path / "ext/m.onnx", "--db", env["db"], "--out", out], capsys, c, "bundle_external_data", "ok")  # fmt: skip
     call(export_main, ["unity", "--verify", out], capsys, c, "bundle_external_data_verifies", "ok")
     bm = next(out.rglob("model.onnx"))
     from ksapr.unity_bridge.bundle import external_data_files
 
+    src = onnx.load(str(tmp_path / "ext/m.onnx"), load_external_data=False)
+    record(c, "source_model_has_external_data", bool(external_data_files(src)))
     record(c, "bundled_model_self_contained", not external_data_files(onnx.load(str(bm), load_external_data=False)))
+    outside = tmp_path / "ext2"
+    outside.mkdir()
+    onnx.save(m, str(tmp_path / "ext2/m.onnx"), save_as_external_data=True, location="../ext/m.data", size_threshold=256)
+    call(export_main, ["unity", "--model", outside / "m.onnx", "--db", env["db"], "--out", tmp_path / "b2"], capsys, c, "bundle_external_data_outside_refused")  # fmt: skip
 
 
 def _dead_pid() -> int:
