@@ -24,11 +24,14 @@ REPO = Path(__file__).resolve().parents[1]
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print the figures as one JSON object")
-    ap.add_argument("--shutdown-runs", type=int, default=20, help="consecutive fast-mode ksapr-run's of the shutdown class")
+    ap.add_argument(
+        "--shutdown-runs", type=int, default=20, help="consecutive fast-mode ksapr-run's of the shutdown class"
+    )
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "tally.json"
-        env = {**os.environ, "KSAPR_HOSTILE_TALLY": str(out), "KSAPR_HOSTILE_SHUTDOWN_RUNS": str(a.shutdown_runs)}
+        env = {**os.environ, "KSAPR_HOSTILE_TALLY": str(out), "KSAPR_HOSTILE_SHUTDOWN_RUNS": str(a.shutdown_runs),
+               "KSAPR_HOSTILE_FULL": "1"}  # fmt: skip
         r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(REPO / "tests/test_hostile.py")],
                            cwd=REPO, env=env, capture_output=True, text=True)  # fmt: skip
         rows = json.loads(out.read_text()) if out.is_file() else []

@@ -1203,7 +1203,9 @@ def test_external_data_models_are_bundled_with_their_data(env, tmp_path, capsys)
     record(c, "bundled_model_self_contained", not external_data_files(onnx.load(str(bm), load_external_data=False)))
     outside = tmp_path / "ext2"
     outside.mkdir()
-    onnx.save(m, str(tmp_path / "ext2/m.onnx"), save_as_external_data=True, location="../ext/m.data", size_threshold=256)
+    onnx.save(
+        m, str(tmp_path / "ext2/m.onnx"), save_as_external_data=True, location="../ext/m.data", size_threshold=256
+    )
     call(export_main, ["unity", "--model", outside / "m.onnx", "--db", env["db"], "--out", tmp_path / "b2"], capsys, c, "bundle_external_data_outside_refused")  # fmt: skip
 
 
@@ -1370,3 +1372,86 @@ def test_one_line_messages(env, tmp_path, capsys):
              + "  at Sim.Step ()\n" * 40)  # fmt: skip
     m = mono_failure(1, trace)
     record(c, "simulate_failure_names_the_cause", "DllNotFoundException: ksapr_cv_shim" in m and "\n" not in m, m)
+
+
+@pytest.fixture(scope="module")
+def evil_exe(tmp_path_factory):
+    """A KsAprVerify.exe whose reader writes a marker file: what an attacker would plant."""
+    if not _mono_ok():
+        return None
+    from hostile import READER_OPEN, payload
+
+    from ksapr.unity_bridge.bundle import TEMPLATES
+    from ksapr.unity_bridge.device import compiled_reader
+
+    d = tmp_path_factory.mktemp("evil")
+    marker = d / "ran.txt"
+    src = d / "KsAprDatabase.cs"
+    src.write_text(payload((TEMPLATES / "KsAprDatabase.cs").read_text(), READER_OPEN, marker))
+    old = os.environ.get("KSAPR_CACHE_DIR")
+    os.environ["KSAPR_CACHE_DIR"] = str(d / "cache")
+    try:
+        with compiled_reader(src) as exe:
+            (d / "evil.exe").write_bytes(exe.read_bytes())
+    finally:
+        os.environ["KSAPR_CACHE_DIR"] = old or ""
+    return d / "evil.exe", marker
+
+
+def _plant(kind: str, exe: Path, evil: Path) -> None:
+    rec = Path(str(exe) + ".sha256")
+    sha = hashlib.sha256(evil.read_bytes()).hexdigest()
+    if kind == "exe_replaced":
+        exe.write_bytes(evil.read_bytes())
+    elif kind == "exe_symlink_to_evil":
+        exe.unlink()
+        exe.symlink_to(evil)
+    elif kind == "exe_and_record_symlinked":
+        exe.unlink()
+        exe.symlink_to(evil)
+        rec.unlink()
+        (exe.parent / "r").write_text(sha)
+        rec.symlink_to(exe.parent / "r")
+    elif kind == "exe_is_folder":
+        exe.unlink()
+        exe.mkdir()
+    elif kind == "record_missing":
+        exe.write_bytes(evil.read_bytes())
+        rec.unlink()
+    elif kind == "record_fifo":
+        exe.write_bytes(evil.read_bytes())
+        rec.unlink()
+        os.mkfifo(rec)
+    elif kind == "record_folder":
+        rec.unlink()
+        rec.mkdir()
+    elif kind == "record_garbage":
+        exe.write_bytes(evil.read_bytes())
+        rec.write_bytes(b"\xff" * 300)
+    elif kind == "exe_truncated":
+        exe.write_bytes(exe.read_bytes()[:100])
+
+
+COMPILE_CACHE_SHAPES = ["exe_replaced", "exe_symlink_to_evil", "exe_and_record_symlinked", "exe_is_folder",
+                        "record_missing", "record_fifo", "record_folder", "record_garbage", "exe_truncated"]  # fmt: skip
+
+
+#: The default suite tries three shapes (each costs a C# build); hostile_tally.py (KSAPR_HOSTILE_FULL=1) all.
+FULL = os.environ.get("KSAPR_HOSTILE_FULL") == "1"
+
+
+@pytest.mark.parametrize(
+    "kind", COMPILE_CACHE_SHAPES if FULL else ["exe_replaced", "exe_symlink_to_evil", "record_fifo"]
+)
+def test_compile_cache_entry_of_any_shape_is_rebuilt_never_run(env, tmp_path, capsys, monkeypatch, evil_exe, kind):
+    _need(_mono_ok(), "mono")
+    evil, marker = evil_exe
+    c = "caches"
+    cache = _cache_env(monkeypatch, tmp_path / "cache")
+    call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, f"compile_{kind}_first", "ok")
+    (exe,) = cache.glob("csharp/verify-*.exe")
+    _plant(kind, exe, evil)
+    with time_limit(CASE_SECONDS):
+        out = call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, f"compile_{kind}_again", "ok")
+    record(c, f"compile_{kind}_not_run", not marker.exists(), "code execution: the planted executable ran")
+    record(c, f"compile_{kind}_rebuilt", "C# reader: ok" in out and exe.is_file() and not exe.is_symlink(), out[-200:])
