@@ -65,10 +65,31 @@ def dir_problem(p: Path) -> str | None:
     return None
 
 
+def ancestor_problem(p: Path) -> str | None:
+    """Why a folder above the cache root would let another user swap the cache out (None: none can):
+    each existing ancestor must be owned by the current user or root, and if others may write in it,
+    have the sticky bit (as /tmp does), so nobody else can rename what is in it."""
+    uid = os.getuid() if hasattr(os, "getuid") else None
+    for a in Path(os.path.abspath(p)).parents:
+        try:
+            st = os.stat(a)
+        except OSError:
+            continue
+        if uid is not None and st.st_uid not in (uid, 0):
+            return f"its folder {a} is owned by uid {st.st_uid}"
+        if st.st_mode & 0o022 and not st.st_mode & stat.S_ISVTX:
+            return f"its folder {a} is writable by others (mode {stat.S_IMODE(st.st_mode):o}, no sticky bit)"
+    return None
+
+
 def private_dir(*parts: str) -> Path | None:
     """``cache_root()/parts…``, each level created ``0700`` where missing and checked
     (:func:`dir_problem`); None (with a warning) when one is not private."""
     p = cache_root()
+    why = ancestor_problem(p)
+    if why is not None:
+        warn(f"ksapr cache {p}: {why}; not using it (set KSAPR_CACHE_DIR to a private folder)")
+        return None
     levels = [p]
     for part in parts:
         p = p / part

@@ -862,6 +862,7 @@ CACHE_ROOT_CASES = {
     "symlink": lambda d: (d.parent.joinpath("real").mkdir(0o700), d.symlink_to(d.parent / "real")),
     "a_file": lambda d: d.write_text("x"),
     "subfolder_world_writable": lambda d: (d.mkdir(0o700), (d / "csharp").mkdir(), os.chmod(d / "csharp", 0o777)),
+    "parent_world_writable_not_sticky": lambda d: (os.chmod(d.parent, 0o777), d.mkdir(0o700)),
 }  # fmt: skip
 
 
@@ -987,13 +988,13 @@ def test_a_dead_worker_fails_the_packing_at_once_naming_image_and_signal(tmp_pat
 
 
 def _far_frames(env, tmp_path, n_frames: int) -> tuple[Path, Path]:
-    """Big frames (1280×960) and a constant far-away pose: every frame abandons its SIFT."""
+    """Phone-size frames (1920×1080) and a constant far-away pose: every frame abandons its SIFT."""
     import cv2
 
     root = tmp_path / "big"
     root.mkdir()
     src = cv2.imread(str(env["root"] / read_poses(env["pred"]).names[0]))
-    big = cv2.resize(src, (1280, 960))
+    big = cv2.resize(src, (1920, 1080))
     for i in range(n_frames):
         cv2.imwrite(str(root / f"f{i:03d}.jpg"), np.roll(big, 7 * i, axis=1))
     model = make_pose_onnx(tmp_path / "far.onnx", [100, 100, 100, 1, 0, 0, 0], size=(32, 32))
@@ -1004,19 +1005,19 @@ def test_fast_mode_exits_0_every_time(env, tmp_path):
     """Abandoned speculations are still inside OpenCV when the run ends: the pool waits (bounded)
     before the interpreter finalises.  KSAPR_HOSTILE_SHUTDOWN_RUNS (hostile_tally: 20) runs in a row."""
     runs = int(os.environ.get("KSAPR_HOSTILE_SHUTDOWN_RUNS", "3"))
-    root, model = _far_frames(env, tmp_path, 12)
+    root, model = _far_frames(env, tmp_path, 20)
     rcs = []
     for i in range(runs):
         out = tmp_path / f"r{i}.jsonl"
         cmd = [sys.executable, "-m", "ksapr.runtime.cli_run", "--db", str(env["db"]), "--model", str(model),
-               "--image-root", str(root), "--out", str(out), "--quiet", "--mode", "fast"]  # fmt: skip
+               "--image-root", str(root), "--out", str(out), "--quiet", "--mode", "fast", "--schedule", "overlap"]  # fmt: skip
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         rcs.append(r.returncode)
         n = len(out.read_text().splitlines()) if out.is_file() else 0
         record(
             "shutdown",
             f"fast_run_{i}_exit_0",
-            r.returncode == 0 and n == 12,
+            r.returncode == 0 and n == 20,
             f"rc {r.returncode}, {n} rows, {r.stderr[-200:]!r}",
         )
 
