@@ -4,8 +4,10 @@ Every cache ksapr keeps (the measured thread split, the compiled OpenCV shim, th
 verify / simulate executables) lives under :func:`cache_root` (``$KSAPR_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/ksapr``, else ``~/.cache/ksapr``), never at a predictable path of the shared temp
 folder.  :func:`private_dir` creates each folder ``0700`` and checks it on every use: a real folder
-(not a symbolic link), owned by the current user, not group- or world-writable.  A folder that fails
-the check is not used (a warning says why; the caller builds in a fresh private temporary folder).
+(not a symbolic link), owned by the current user, not group- or world-writable, below folders no other
+user can rename it out of.  A root that fails the check is not used (a warning says why; the caller
+builds in a fresh private temporary folder); a sub-folder that fails it (inside the private root) is
+replaced by a private one.
 
 Entries are checked before use: a JSON entry (:func:`read_json_entry`) is a bounded regular file that
 parses and passes the caller's validator; an artefact (:func:`artefact`: a compiled library or
@@ -107,6 +109,12 @@ def private_dir(*parts: str) -> Path | None:
                 warn(f"ksapr cache {level}: cannot be created ({e.strerror}); not caching")
                 return None
         why = dir_problem(level)
+        if why is not None and i > 0:  # an entry of a private folder: ours to replace
+            warn(f"ksapr cache {level}: {why}; replacing it with a private folder")
+            _remove_entry(level)
+            with contextlib.suppress(OSError):
+                os.mkdir(level, 0o700)
+            why = dir_problem(level)
         if why is not None:
             warn(f"ksapr cache {level}: {why}; not using it (remove it, or set KSAPR_CACHE_DIR)")
             return None

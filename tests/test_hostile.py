@@ -862,6 +862,8 @@ CACHE_ROOT_CASES = {
     "symlink": lambda d: (d.parent.joinpath("real").mkdir(0o700), d.symlink_to(d.parent / "real")),
     "a_file": lambda d: d.write_text("x"),
     "subfolder_world_writable": lambda d: (d.mkdir(0o700), (d / "csharp").mkdir(), os.chmod(d / "csharp", 0o777)),
+    "subfolder_symlink": lambda d: (d.mkdir(0o700), (d.parent / "elsewhere").mkdir(), (d / "csharp").symlink_to(d.parent / "elsewhere")),
+    "subfolder_is_a_file": lambda d: (d.mkdir(0o700), (d / "csharp").write_text("x")),
     "parent_world_writable_not_sticky": lambda d: (os.chmod(d.parent, 0o777), d.mkdir(0o700)),
 }  # fmt: skip
 
@@ -885,7 +887,12 @@ def test_a_cache_folder_that_is_not_private_is_not_used(env, tmp_path, capsys, m
         record(c, f"root_{name}_not_trusted", fingerprint(bad) == before and r.reason != "bad_image", str(r.reason))
     if _mono_ok():
         out = call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, f"{name}_verify_still_ok", "ok")
-        record(c, f"{name}_verify_left_it_alone", fingerprint(bad) == before and "C# reader: ok" in out)
+        if bad == d:  # the root is not ours to change: left alone, a throw-away folder used instead
+            record(c, f"{name}_verify_left_it_alone", fingerprint(bad) == before and "C# reader: ok" in out)
+        else:  # a sub-folder of the private root: replaced by a private one
+            st = os.lstat(bad)
+            ok = stat.S_ISDIR(st.st_mode) and stat.S_IMODE(st.st_mode) == 0o700 and "C# reader: ok" in out
+            record(c, f"{name}_replaced_by_a_private_folder", ok, oct(st.st_mode))
 
 
 def _split_cache(env, tmp_path, monkeypatch) -> tuple[Path, str]:
