@@ -685,3 +685,783 @@ def test_outputs_honour_the_umask(env, tmp_path):
     modes = {stat.S_IMODE(os.stat(tmp_path / "r.jsonl").st_mode), stat.S_IMODE(os.stat(tmp_path / "b").st_mode)}
     readme = stat.S_IMODE(os.stat(tmp_path / "b" / "README.md").st_mode)
     record("faults", "umask_honoured", modes == {0o640, 0o750} and readme == 0o640, f"{modes} {oct(readme)}")
+
+
+# -- G. trust boundaries: bundle code, caches, worker death, shutdown, metadata, matrices, symlinks -------------
+def _mono_ok() -> bool:
+    import shutil
+
+    return all(shutil.which(t) for t in ("mcs", "mono"))
+
+
+def _sim_ok() -> bool:
+    import shutil
+
+    return _mono_ok() and all(shutil.which(t) for t in ("g++", "pkg-config"))
+
+
+def _need(ok: bool, what: str):
+    if not ok:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true but {what} is not installed", pytrace=False)
+        pytest.skip(f"{what} not installed")
+
+
+def _tamper_reader(b: Path, marker: Path, reseal_after: bool) -> None:
+    from hostile import READER_OPEN, payload, reseal
+
+    p = next(b.rglob("KsAprDatabase.cs"))
+    p.write_text(payload(p.read_text(), READER_OPEN, marker))
+    if reseal_after:
+        reseal(b)
+
+
+def _tamper_retrieval(b: Path, marker: Path, reseal_after: bool) -> None:
+    from hostile import RETRIEVAL_OPEN, payload, reseal
+
+    p = next(b.rglob("KsAprRetrieval.cs"))
+    p.write_text(payload(p.read_text(), RETRIEVAL_OPEN, marker))
+    if reseal_after:
+        reseal(b)
+
+
+def _tamper_reader_and_params(b: Path, marker: Path, reseal_after: bool) -> None:
+    _tamper_reader(b, marker, False)
+    _edit(b, lambda m: {**m, "params": {**m["params"], "gamma": 99}})  # a manifest check fails, files reseal
+    if reseal_after:
+        from hostile import reseal
+
+        reseal(b)
+
+
+BUNDLE_CODE_CASES = {
+    # name: (tamper, reseal the manifest afterwards)
+    "reader_payload_manifest_stale": (_tamper_reader, False),
+    "reader_payload_manifest_resealed": (_tamper_reader, True),
+    "reader_payload_and_params_tampered": (_tamper_reader_and_params, True),
+    "retrieval_payload_manifest_resealed": (_tamper_retrieval, True),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLE_CODE_CASES))
+def test_verify_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_path, capsys, name):
+    _need(_mono_ok(), "mono")
+    b = _copy_bundle(env, tmp_path)
+    marker = tmp_path / "ran.txt"
+    tamper, reseal_after = BUNDLE_CODE_CASES[name]
+    tamper(b, marker, reseal_after)
+    call(export_main, ["unity", "--verify", b], capsys, "bundle code", f"verify_{name}")
+    record("bundle code", f"verify_{name}_not_executed", not marker.exists(), "code execution: the bundle's C# ran")
+    if "reader" in name and reseal_after and "params" not in name:
+        capsys.readouterr()
+        export_main(["unity", "--verify", str(b), "--json"])
+        r = json.loads(capsys.readouterr().out)
+        record(
+            "bundle code",
+            f"verify_{name}_says_modified",
+            "modified reader, not run" in r["device_reader"],
+            r["device_reader"],
+        )
+
+
+def test_no_bundle_code_runs_before_every_manifest_check_passed(env, tmp_path, capsys):
+    """The code is the kit's own, but the bundle fails a manifest check: the reader is not run, and
+    --simulate refuses before compiling anything."""
+    c = "bundle code"
+    b = _copy_bundle(env, tmp_path)
+    (b / "Assets" / "stray.txt").write_text("x")
+    capsys.readouterr()
+    rc = export_main(["unity", "--verify", str(b), "--json"])
+    r = json.loads(capsys.readouterr().out)
+    record(
+        c,
+        "verify_failed_manifest_reader_not_run",
+        rc == 2 and r["device_reader"].startswith("not run"),
+        r["device_reader"],
+    )
+    argv = ["unity", "--simulate", b, "--pred", env["pred"], "--image-root", env["root"]]
+    call(export_main, argv, capsys, c, "simulate_failed_manifest_refused")
+
+
+@pytest.mark.parametrize("name", ["reader_payload_manifest_resealed", "retrieval_payload_manifest_resealed",
+                                  "reader_payload_manifest_stale"])  # fmt: skip
+@pytest.mark.parametrize("app", [False, True], ids=["pipeline", "app"])
+def test_simulate_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_path, capsys, name, app):
+    _need(_sim_ok(), "mono, g++, pkg-config")
+    b = _copy_bundle(env, tmp_path)
+    marker = tmp_path / "ran.txt"
+    tamper, reseal_after = BUNDLE_CODE_CASES[name]
+    tamper(b, marker, reseal_after)
+    argv = ["unity", "--simulate", b, "--pred", env["pred"], "--image-root", env["root"]] + (["--app"] if app else [])
+    case = f"simulate{'_app' if app else ''}_{name}"
+    call(export_main, argv, capsys, "bundle code", case)
+    record("bundle code", f"{case}_not_executed", not marker.exists(), "code execution: the bundle's C# ran")
+
+
+SYMLINK_CASES = {
+    "folder_link_to_etc": lambda b: (b / "Assets" / "etclink").symlink_to("/etc"),
+    "folder_link_deep": lambda b: (next(b.glob("Packages/*/Runtime")) / "more").symlink_to("/usr/share"),
+    "dangling_link": lambda b: (b / "Assets" / "gone").symlink_to(b / "nothing-here"),
+    "link_to_own_file": lambda b: (b / "Assets" / "readme2").symlink_to(b / "README.md"),
+    "link_loop": lambda b: (b / "Assets" / "loop").symlink_to(b / "Assets"),
+    "fifo_in_bundle": lambda b: os.mkfifo(b / "Assets" / "pipe"),
+    "listed_folder_link": lambda b: (lambda s: (s.rename(b / "Scripts.real"), s.symlink_to(b / "Scripts.real")))(next(b.glob("Packages/*/Runtime"))),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(SYMLINK_CASES))
+def test_verify_refuses_links_and_special_files_anywhere(env, tmp_path, capsys, name):
+    b = _copy_bundle(env, tmp_path)
+    SYMLINK_CASES[name](b)
+    call(export_main, ["unity", "--verify", b], capsys, "symlinks", name)
+
+
+def _cache_env(monkeypatch, d: Path) -> Path:
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(d))
+    return d
+
+
+def test_compile_caches_live_in_the_private_cache_and_are_checked(env, tmp_path, capsys, monkeypatch):
+    """Nothing is read from or written to a predictable path of the shared temp folder; a planted or
+    corrupted entry of the private cache is rebuilt (its digest no longer matches), never run."""
+    _need(_mono_ok(), "mono")
+    import tempfile
+
+    c = "caches"
+    cache = _cache_env(monkeypatch, tmp_path / "cache")
+    planted = Path(tempfile.gettempdir()) / "ksapr-device-check"
+    shared_before = sorted(planted.glob("*")) if planted.is_dir() else []
+    call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, "verify_builds_into_private_cache", "ok")
+    exes = sorted(cache.glob("csharp/verify-*.exe"))
+    record(
+        c, "verify_exe_in_private_cache", len(exes) == 1 and (cache / "csharp").stat().st_mode & 0o077 == 0, str(exes)
+    )
+    record(c, "digest_recorded_beside_it", exes and Path(str(exes[0]) + ".sha256").is_file())
+    # The entry is replaced by another program (here: KsAprVerify built from a reader that writes a file).
+    from hostile import READER_OPEN, payload
+
+    from ksapr.unity_bridge.bundle import TEMPLATES
+    from ksapr.unity_bridge.device import compiled_reader
+
+    marker = tmp_path / "ran.txt"
+    evil_src = tmp_path / "KsAprDatabase.cs"
+    evil_src.write_text(payload((TEMPLATES / "KsAprDatabase.cs").read_text(), READER_OPEN, marker))
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "evil-cache"))
+    with compiled_reader(evil_src) as evil_exe:
+        exes[0].write_bytes(evil_exe.read_bytes())
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(cache))
+    out = call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, "verify_with_planted_exe", "ok")
+    record(c, "planted_exe_not_run", not marker.exists(), "code execution: the planted executable ran")
+    record(c, "planted_exe_rebuilt_reader_ok", "C# reader: ok" in out, out[-200:])
+    shared_after = sorted(planted.glob("*")) if planted.is_dir() else []
+    record(c, "nothing_in_shared_tmp", shared_after == shared_before, str(shared_after[-3:]))
+
+
+CACHE_ROOT_CASES = {
+    "group_writable": lambda d: (d.mkdir(), os.chmod(d, 0o770)),
+    "world_writable": lambda d: (d.mkdir(), os.chmod(d, 0o777)),
+    "other_owner": lambda d: (d.mkdir(0o700), os.chown(d, 65534, 65534)),
+    "symlink": lambda d: (d.parent.joinpath("real").mkdir(0o700), d.symlink_to(d.parent / "real")),
+    "a_file": lambda d: d.write_text("x"),
+    "subfolder_world_writable": lambda d: (d.mkdir(0o700), (d / "csharp").mkdir(), os.chmod(d / "csharp", 0o777)),
+    "subfolder_symlink": lambda d: (d.mkdir(0o700), (d.parent / "elsewhere").mkdir(), (d / "csharp").symlink_to(d.parent / "elsewhere")),
+    "subfolder_is_a_file": lambda d: (d.mkdir(0o700), (d / "csharp").write_text("x")),
+    "parent_world_writable_not_sticky": lambda d: (os.chmod(d.parent, 0o777), d.mkdir(0o700)),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(CACHE_ROOT_CASES))
+def test_a_cache_folder_that_is_not_private_is_not_used(env, tmp_path, capsys, monkeypatch, name):
+    if name == "other_owner" and os.getuid() != 0:
+        pytest.skip("chown to another user needs root")
+    c = "caches"
+    d = tmp_path / "cache"
+    CACHE_ROOT_CASES[name](d)
+    bad = d / "csharp" if name.startswith("subfolder") else d  # the folder that must not be used
+    before = fingerprint(bad)
+    _cache_env(monkeypatch, d)
+    from ksapr.runtime import KeyframeSelector, SelectorOptions
+
+    if bad == d:  # the thread split's cache is the root itself
+        opts = SelectorOptions(env["db"], model=env["model"], mode="fast", threads=1)
+        with pytest.warns(UserWarning, match="ksapr cache"), KeyframeSelector(opts) as s:
+            r = s.process_file(env["root"] / read_poses(env["pred"]).names[0])
+        record(c, f"root_{name}_not_trusted", fingerprint(bad) == before and r.reason != "bad_image", str(r.reason))
+    if _mono_ok():
+        out = call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, f"{name}_verify_still_ok", "ok")
+        if bad == d:  # the root is not ours to change: left alone, a throw-away folder used instead
+            record(c, f"{name}_verify_left_it_alone", fingerprint(bad) == before and "C# reader: ok" in out)
+        else:  # a sub-folder of the private root: replaced by a private one
+            st = os.lstat(bad)
+            ok = stat.S_ISDIR(st.st_mode) and stat.S_IMODE(st.st_mode) == 0o700 and "C# reader: ok" in out
+            record(c, f"{name}_replaced_by_a_private_folder", ok, oct(st.st_mode))
+
+
+def _split_cache(env, tmp_path, monkeypatch) -> tuple[Path, str]:
+    from ksapr.runtime import KeyframeSelector, SelectorOptions
+
+    d = _cache_env(monkeypatch, tmp_path / "cache")
+    with KeyframeSelector(SelectorOptions(env["db"], model=env["model"], mode="fast", threads=1)):
+        pass
+    f = d / "thread_splits.json"
+    (key,) = json.loads(f.read_text())["entries"]
+    return f, key
+
+
+def _split_shapes():
+    from hostile import split_cache_shapes
+
+    return sorted(split_cache_shapes("k")) + ["fifo", "folder", "symlink_to_file", "symlink_dangling", "huge"]
+
+
+@pytest.mark.parametrize("name", _split_shapes())
+def test_thread_split_cache_of_any_shape_is_ignored_and_rewritten(env, tmp_path, monkeypatch, name):
+    from hostile import split_cache_shapes
+
+    from ksapr.runtime import KeyframeSelector, SelectorOptions
+    from ksapr.runtime.threads import candidates, validate_cache
+
+    c = "caches"
+    f, key = _split_cache(env, tmp_path, monkeypatch)
+    f.unlink()
+    target = tmp_path / "precious.txt"
+    target.write_text("keep me")
+    if name == "fifo":
+        os.mkfifo(f)
+    elif name == "folder":
+        f.mkdir()
+        (f / "x").write_text("x")
+    elif name == "symlink_to_file":
+        f.symlink_to(target)
+    elif name == "symlink_dangling":
+        f.symlink_to(tmp_path / "nowhere")
+    elif name == "huge":
+        f.write_bytes(b" " * (5 * 1024 * 1024) + b"{}")
+    else:
+        f.write_bytes(split_cache_shapes(key)[name])
+    try:
+        opts = SelectorOptions(env["db"], model=env["model"], mode="fast", threads=1)
+        with time_limit(CASE_SECONDS), pytest.warns(UserWarning, match="ksapr cache"), KeyframeSelector(opts) as s:
+            split = (s.ort_threads, s.cv_threads, s.split.schedule, s.split.source)
+            r = s.process_file(env["root"] / read_poses(env["pred"]).names[0])
+    except Hang:
+        record(c, f"split_{name}", False, "hang")
+    except BaseException as e:
+        record(c, f"split_{name}", False, f"crash: {type(e).__name__}: {e}")
+    ok = split[:3] in candidates(1) and split[3] == "measured" and r.reason != "bad_image"
+    record(c, f"split_{name}_remeasured_within_budget", ok, str(split))
+    try:
+        fresh = validate_cache(json.loads(f.read_text()))
+        rewritten = fresh["entries"][key]["ort"] == split[0] and not f.is_symlink()
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        rewritten = False
+        fresh = repr(e)
+    record(c, f"split_{name}_rewritten", rewritten, str(fresh)[:200])
+    record(c, f"split_{name}_link_target_untouched", target.read_text() == "keep me")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc children")
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM", "SIGSEGV", "SIGABRT", "SIGBUS", "SIGUSR1"])
+def test_a_dead_worker_fails_the_packing_at_once_naming_image_and_signal(tmp_path, sig):
+    root = make_7scenes(tmp_path / "big", n=60, seqs=(1, 2), train=(1, 2))
+    out = tmp_path / "o.ksdb"
+    cmd = [sys.executable, "-m", "ksapr.export.cli", "db", str(root), "--out", str(out), "--workers", "2", "--quiet"]
+    p = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    kids: set[int] = set()
+    while time.time() < deadline and len(kids) < 2:
+        kids = _children(p.pid)
+        time.sleep(0.02)
+    time.sleep(0.3)  # the workers are packing
+    victim = min(kids)
+    os.kill(victim, getattr(signal, sig))
+    t0 = time.time()
+    try:
+        _, err = p.communicate(timeout=20)
+        took = time.time() - t0
+    except subprocess.TimeoutExpired:
+        p.kill()
+        _, err = p.communicate()
+        record("worker death", f"db_worker_{sig}", False, "hang: no answer within 20 s")
+        took = float("inf")
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    ok = p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:") and sig in lines[0]
+    ok &= ".png" in lines[0] and took < 10
+    record("worker death", f"db_worker_{sig}_one_line", ok, f"rc {p.returncode} in {took:.1f} s: {err[-300:]!r}")
+    end = time.time() + 10
+    while time.time() < end and any(_alive(k) for k in kids):
+        time.sleep(0.05)
+    record(
+        "worker death", f"db_worker_{sig}_no_orphans_no_output", not any(_alive(k) for k in kids) and not out.exists()
+    )
+
+
+def _far_frames(env, tmp_path, n_frames: int) -> tuple[Path, Path]:
+    """Phone-size frames (1920×1080) and a constant far-away pose: every frame abandons its SIFT."""
+    import cv2
+
+    root = tmp_path / "big"
+    root.mkdir()
+    src = cv2.imread(str(env["root"] / read_poses(env["pred"]).names[0]))
+    big = cv2.resize(src, (1920, 1080))
+    for i in range(n_frames):
+        cv2.imwrite(str(root / f"f{i:03d}.jpg"), np.roll(big, 7 * i, axis=1))
+    model = make_pose_onnx(tmp_path / "far.onnx", [100, 100, 100, 1, 0, 0, 0], size=(32, 32))
+    return root, model
+
+
+def test_fast_mode_exits_0_every_time(env, tmp_path):
+    """Abandoned speculations are still inside OpenCV when the run ends: the pool waits (bounded)
+    before the interpreter finalises.  KSAPR_HOSTILE_SHUTDOWN_RUNS (hostile_tally: 20) runs in a row."""
+    runs = int(os.environ.get("KSAPR_HOSTILE_SHUTDOWN_RUNS", "3"))
+    root, model = _far_frames(env, tmp_path, 20)
+    rcs = []
+    for i in range(runs):
+        out = tmp_path / f"r{i}.jsonl"
+        cmd = [sys.executable, "-m", "ksapr.runtime.cli_run", "--db", str(env["db"]), "--model", str(model),
+               "--image-root", str(root), "--out", str(out), "--quiet", "--mode", "fast", "--schedule", "overlap"]  # fmt: skip
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        rcs.append(r.returncode)
+        n = len(out.read_text().splitlines()) if out.is_file() else 0
+        record(
+            "shutdown",
+            f"fast_run_{i}_exit_0",
+            r.returncode == 0 and n == 20,
+            f"rc {r.returncode}, {n} rows, {r.stderr[-200:]!r}",
+        )
+
+
+def test_api_selector_left_open_still_exits_cleanly(env, tmp_path):
+    """A script that never closes its selector (speculation still running at exit) exits 0 too."""
+    root, model = _far_frames(env, tmp_path, 4)
+    code = (
+        "import sys; from pathlib import Path; from ksapr.runtime import KeyframeSelector, SelectorOptions; "
+        f"s = KeyframeSelector(SelectorOptions({str(env['db'])!r}, model={str(model)!r}, mode='fast')); "
+        f"[s.process_file(p) for p in sorted(Path({str(root)!r}).glob('*.jpg'))]; print('done')"
+    )
+    rcs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120) for _ in range(2)]
+    record("shutdown", "api_unclosed_exit_0", all(r.returncode == 0 and "done" in r.stdout for r in rcs),
+           str([(r.returncode, r.stderr[-200:]) for r in rcs]))  # fmt: skip
+
+
+def _model_with_preprocess(tmp_path: Path, value: str, name: str, dynamic: bool = True) -> Path:
+    """The tiny constant model with ``ksapr.preprocess`` = ``value``; ``dynamic``: its input's H and W
+    symbolic (then only the bounds can refuse a size)."""
+    import onnx
+
+    m = onnx.load(str(make_pose_onnx(tmp_path / f"{name}.src.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32))))
+    if dynamic:
+        for d, label in zip(m.graph.input[0].type.tensor_type.shape.dim[2:], ("H", "W")):
+            d.dim_param = label
+    for e in m.metadata_props:
+        if e.key == "ksapr.preprocess":
+            e.value = value
+    onnx.save(m, str(tmp_path / f"{name}.onnx"))
+    return tmp_path / f"{name}.onnx"
+
+
+METADATA_CASES = {
+    "size_12000": '{"rule": "resize", "size": [12000, 12000]}',
+    "size_zero": '{"rule": "resize", "size": [0, 0]}',
+    "size_negative": '{"rule": "resize", "size": [-32, 32]}',
+    "size_1e300": '{"rule": "resize", "size": [1e300, 32]}',
+    "size_float": '{"rule": "resize", "size": [32.5, 32]}',
+    "size_bool": '{"rule": "resize", "size": [true, 32]}',
+    "size_three": '{"rule": "resize", "size": [32, 32, 3]}',
+    "size_string": '{"rule": "resize", "size": "32x32"}',
+    "size_disagrees_with_graph": '{"rule": "resize", "size": [48, 64]}',
+    "short_side_huge": '{"rule": "resize_short_center_crop", "size": [32, 32], "short_side": 1000000}',
+    "short_side_1e300": '{"rule": "resize_short_center_crop", "size": [32, 32], "short_side": 1e300}',
+    "rule_unknown": '{"rule": "magic", "size": [32, 32]}',
+    "not_an_object": "[32, 32]",
+    "not_json": "{size",
+}
+
+
+@pytest.mark.parametrize("name", sorted(METADATA_CASES))
+def test_model_metadata_is_checked_against_the_graph_and_bounds(env, tmp_path, capsys, name):
+    m = _model_with_preprocess(tmp_path, METADATA_CASES[name], name, dynamic=name != "size_disagrees_with_graph")
+    out = tmp_path / "o.jsonl"
+    argv = ["--db", env["db"], "--model", m, "--image-root", env["root"], "--out", out, "--quiet"]
+    call(run_main, argv, capsys, "metadata", f"run_{name}")
+    record("metadata", f"run_{name}_nothing_written", not out.exists())
+
+
+def _rot(m: np.ndarray, r: np.ndarray) -> list:
+    m = np.array(m, dtype=np.float64)
+    m[:3, :3] = m[:3, :3] @ r
+    return m.tolist()
+
+
+MATRIX_CASES = {
+    "reflection": np.diag([1.0, 1.0, -1.0]),
+    "point_reflection": -np.eye(3),
+    "scale_5": 5 * np.eye(3),
+    "scale_0.5": 0.5 * np.eye(3),
+    "shear": np.array([[1, 0.8, 0], [0, 1, 0], [0, 0, 1.0]]),
+    "small_shear_0.01": np.array([[1, 0.01, 0], [0, 1, 0], [0, 0, 1.0]]),
+    "anisotropic": np.diag([1.0, 2.0, 1.0]),
+    "rank_deficient": np.diag([1.0, 1.0, 0.0]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MATRIX_CASES))
+def test_pose_matrices_must_be_rotations(tmp_path, capsys, name):
+    c = "matrices"
+    root = _nerf_with(tmp_path, lambda m, r: {**m, "frames": [*m["frames"][:1], {**m["frames"][1], "transform_matrix": _rot(m["frames"][1]["transform_matrix"], MATRIX_CASES[name])}, *m["frames"][2:]]})  # fmt: skip
+    frame = json.loads((root / "transforms.json").read_text())["frames"][1]["file_path"]
+    out = tmp_path / "o.ksdb"
+    call(export_main, ["db", root, "--out", out, "--quiet"], capsys, c, f"nerf_{name}")
+    capsys.readouterr()
+    export_main(["db", str(root), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    record(
+        c, f"nerf_{name}_names_file_and_frame", "transforms.json" in err and "frames[1]" in err and frame in err, err
+    )
+    s7 = make_7scenes(tmp_path / "s7", n=2, seqs=(1, 2), train=(1,))
+    pf = s7 / "seq-01/frame-000001.pose.txt"
+    np.savetxt(pf, np.array(_rot(np.loadtxt(pf), MATRIX_CASES[name])))
+    call(export_main, ["db", s7, "--out", out, "--quiet"], capsys, c, f"7scenes_{name}")
+
+
+def test_real_rotations_within_tolerance_still_pack(tmp_path, capsys):
+    """A rotation with 1e-6 noise (what real datasets hold: the fox capture is within 1.2e-6) packs."""
+    rng = np.random.default_rng(1)
+    root = _nerf_with(tmp_path, lambda m, r: {**m, "frames": [{**f, "transform_matrix": (np.array(f["transform_matrix"]) + np.pad(rng.normal(0, 1e-6, (3, 3)), ((0, 1), (0, 1)))).tolist()} for f in m["frames"]]})  # fmt: skip
+    call(
+        export_main,
+        ["db", root, "--out", tmp_path / "o.ksdb", "--quiet"],
+        capsys,
+        "matrices",
+        "noisy_rotation_packs",
+        "ok",
+    )
+
+
+# -- H. the rest of issue 22: recognisers, tracebacks, temporaries, disk full, messages ------------------------
+def test_fifo_in_an_existing_output_is_refused_not_waited_on(env, tmp_path, capsys):
+    c = "reader"
+    out = tmp_path / "out"
+    scene = out / "Assets/StreamingAssets/KSAPR/s"
+    scene.mkdir(parents=True)
+    os.mkfifo(scene / "manifest.json")
+    argv = ["unity", "--model", env["model"], "--db", env["db"], "--out", out]
+    call(export_main, argv, capsys, c, "unity_out_manifest_fifo", protect=[out])
+    demo = tmp_path / "demo"
+    demo.mkdir()
+    os.mkfifo(demo / "summary.json")
+    from ksapr.errors import OutputPathError
+    from ksapr.io import check_output
+
+    try:
+        with time_limit(10):
+            check_output(demo, "demo")
+        record(c, "demo_summary_fifo", False, "accepted")
+    except OutputPathError:
+        record(c, "demo_summary_fifo", True)
+    except Hang:
+        record(c, "demo_summary_fifo", False, "hang")
+
+
+def test_checkpoints_and_architectures_that_used_to_be_tracebacks(env, tmp_path, capsys):
+    torch = pytest.importorskip("torch", reason="torch (ksapr[export]) is needed to export models")
+    c = "options"
+    base = ["model", "ksapr-tiny", "--input-size", 32, 32, "--quiet", "--out", tmp_path / "m.onnx"]
+    torch.save({1: torch.zeros(3)}, tmp_path / "intkeys.pth")
+    torch.save({"w": torch.zeros(3, 3).to_sparse()}, tmp_path / "sparse.pth")
+    torch.save({"w": torch.zeros(2, dtype=torch.complex64)}, tmp_path / "complex.pth")
+    torch.save({"state_dict": {(1, 2): torch.zeros(1)}}, tmp_path / "tuplekeys.pth")
+    for n in ("intkeys", "sparse", "complex", "tuplekeys"):
+        argv = [*base[:2], "--weights", tmp_path / f"{n}.pth", *base[2:]]
+        call(export_main, argv, capsys, c, f"checkpoint_{n}")
+    for spec in ("ksapr:__version__", ":", "ksapr:", ":x", "os:getcwd", "os.path:join", "a b:c", "ksapr.nothing:x"):
+        argv = ["model", spec, "--weights", "random", "--output", "xyzq", "--input-size", 32, 32, "--out", tmp_path / "c.onnx", "--quiet"]  # fmt: skip
+        call(export_main, argv, capsys, c, f"custom_arch_{spec}")
+    ort = tmp_path / "m.ort"
+    ort.write_bytes(b"\x18\x00\x00\x00ORTM" + b"\0" * 200)  # the ORT format's identifier
+    for n, path in (("ort_model", ort), ("garbage_onnx", tmp_path / "g.onnx")):
+        if n == "garbage_onnx":
+            path.write_bytes(b"\x08\x07garbage" * 10)
+        call(
+            export_main,
+            ["unity", "--model", path, "--db", env["db"], "--out", tmp_path / f"b_{n}"],
+            capsys,
+            c,
+            f"unity_{n}",
+        )
+
+
+def test_external_data_models_are_bundled_with_their_data(env, tmp_path, capsys):
+    import onnx
+
+    c = "output paths"
+    from onnx import numpy_helper
+
+    m = onnx.load(str(make_pose_onnx(tmp_path / "busy.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32), busy=1)))
+    for t in m.graph.initializer:  # raw_data: what external data is made of
+        t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t), t.name))
+    (tmp_path / "ext").mkdir()
+    onnx.save(m, str(tmp_path / "ext/m.onnx"), save_as_external_data=True, location="m.data", size_threshold=256)
+    out = tmp_path / "b"
+    call(export_main, ["unity", "--model", tmp_path / "ext/m.onnx", "--db", env["db"], "--out", out], capsys, c, "bundle_external_data", "ok")  # fmt: skip
+    call(export_main, ["unity", "--verify", out], capsys, c, "bundle_external_data_verifies", "ok")
+    bm = next(out.rglob("model.onnx"))
+    from ksapr.unity_bridge.bundle import external_data_files
+
+    src = onnx.load(str(tmp_path / "ext/m.onnx"), load_external_data=False)
+    record(c, "source_model_has_external_data", bool(external_data_files(src)))
+    record(c, "bundled_model_self_contained", not external_data_files(onnx.load(str(bm), load_external_data=False)))
+    outside = tmp_path / "ext2"
+    outside.mkdir()
+    onnx.save(
+        m, str(tmp_path / "ext2/m.onnx"), save_as_external_data=True, location="../ext/m.data", size_threshold=256
+    )
+    call(export_main, ["unity", "--model", outside / "m.onnx", "--db", env["db"], "--out", tmp_path / "b2"], capsys, c, "bundle_external_data_outside_refused")  # fmt: skip
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_temporaries_are_recognisable_and_cleaned_by_the_next_run(env, tmp_path, capsys, monkeypatch):
+    import tempfile
+
+    c = "faults"
+    dead = _dead_pid()
+    base = Path(tempfile.gettempdir())
+    stale = base / f"ksapr-sim.{dead}.abcd"
+    stale.mkdir()
+    (stale / "0.f32").write_bytes(b"x")
+    live = base / f"ksapr-sim.{os.getppid()}.live"
+    live.mkdir()
+    foreign = None
+    if os.getuid() == 0:
+        foreign = base / f"ksapr-sim.{dead}.foreign"
+        foreign.mkdir()
+        os.chown(foreign, 65534, 65534)
+    from ksapr.cache import temp_dir
+
+    with temp_dir("test"):
+        pass
+    record(c, "stale_sim_temp_removed", not stale.exists())
+    record(c, "live_run_temp_kept", live.is_dir())
+    live.rmdir()
+    if foreign is not None:
+        record(c, "other_users_temp_kept", foreign.is_dir())
+        foreign.rmdir()
+    # model export: its scratch folder is .OUT.ksapr-tmp.PID.*, removed by the next export to OUT
+    if __import__("importlib").util.find_spec("torch") is not None:
+        out = tmp_path / "m.onnx"
+        left = tmp_path / f".m.onnx.ksapr-tmp.{dead}.xyz"
+        left.mkdir()
+        (left / "m.onnx").write_bytes(b"half")
+        argv = ["model", "ksapr-tiny", "--weights", "random", "--input-size", 32, 32, "--out", out, "--quiet"]
+        call(export_main, argv, capsys, c, "model_export_after_a_killed_one", "ok")
+        record(c, "killed_model_export_temp_removed", not left.exists() and out.is_file())
+    # --out . (the current folder) is refused in one line and leaves nothing behind
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    call(export_main, ["unity", "--model", env["model"], "--db", env["db"], "--out", "."], capsys, c, "unity_out_dot")
+    record(c, "unity_out_dot_leaves_nothing", sorted(p.name for p in tmp_path.iterdir() if "ksapr" in p.name) == [])
+
+
+def test_atomic_dir_keeps_the_previous_output_recoverable(env, tmp_path, capsys):
+    import shutil
+
+    from ksapr.io import OLD_TAG, atomic_dir, clean_stale_temps
+
+    c = "faults"
+    out = tmp_path / "b"
+    shutil.copytree(env["bundle"], out)
+    prev = fingerprint(out)
+    # killed between the two renames of the fallback path: the previous output sits in .b.ksapr-old.PID.*/x
+    old = tmp_path / f".b{OLD_TAG}.{_dead_pid()}.q"
+    old.mkdir()
+    out.rename(old / "x")
+    clean_stale_temps(out)
+    record(c, "killed_between_renames_previous_restored", fingerprint(out) == prev and not old.exists())
+    # a refused next run (bad model) does not delete it either
+    old.mkdir()
+    out.rename(old / "x")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"junk")
+    call(export_main, ["unity", "--model", bad, "--db", env["db"], "--out", out], capsys, c, "refused_run_after_kill")
+    record(c, "refused_run_keeps_previous", fingerprint(old / "x") == prev or fingerprint(out) == prev)
+    shutil.rmtree(old, ignore_errors=True)
+    if not out.exists():
+        shutil.copytree(env["bundle"], out)
+    # the swap itself: the output exists at every instant (one atomic exchange), the old one is gone after
+    seen = []
+    with atomic_dir(out) as tmp:
+        (tmp / "new.txt").write_text("new")
+        seen.append(out.exists())
+    record(c, "exchange_replaces_whole", (out / "new.txt").is_file() and not (out / "README.md").exists() and all(seen))
+    record(c, "exchange_leaves_nothing", sorted(p.name for p in tmp_path.iterdir() if "ksapr" in p.name) == [])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE stands in for a full disk")
+def test_a_full_disk_keeps_what_ctrl_c_keeps(env, tmp_path):
+    import resource
+
+    def small_disk():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, 1500))
+
+    out = tmp_path / "r.jsonl"
+    cmd = [sys.executable, "-m", "ksapr.runtime.cli_run", *map(str, _run_args(env, out, ["--mode", "paper"]))]
+    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=small_disk, timeout=120)
+    rows = out.read_text().splitlines() if out.is_file() else []
+    whole = all(json.loads(x)["name"] for x in rows)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    ok = (
+        r.returncode == 2
+        and len(rows) >= 1
+        and whole
+        and len(lines) == 1
+        and str(out) in lines[0]
+        and "--out" in lines[0]
+    )
+    ok &= not list(tmp_path.glob(".r.jsonl.ksapr-tmp.*"))
+    record("faults", "disk_full_keeps_finished_lines", ok, f"rc {r.returncode}, {len(rows)} rows, {r.stderr[-300:]!r}")
+
+
+def test_kept_never_replaces_a_file_it_did_not_write(env, tmp_path, capsys):
+    c = "output paths"
+    mine = tmp_path / "my_poses.txt"
+    mine.write_text("a.png 0 0 0 1 0 0 0\n")  # a valid pose file, but not ksapr-run's --kept
+    argv = [*_run_args(env, tmp_path / "o.jsonl"), "--kept", mine]
+    call(run_main, argv, capsys, c, "kept_onto_users_pose_file", protect=[mine])
+    record(c, "kept_refused_before_work", not (tmp_path / "o.jsonl").exists())
+    kept = tmp_path / "kept.txt"
+    call(run_main, [*_run_args(env, tmp_path / "o.jsonl"), "--kept", kept], capsys, c, "kept_first", "ok")
+    call(run_main, [*_run_args(env, tmp_path / "o.jsonl"), "--kept", kept], capsys, c, "kept_over_its_own", "ok")
+    record(c, "kept_readable", read_poses(kept) is not None)
+
+
+def test_one_line_messages(env, tmp_path, capsys):
+    c = "options"
+    # a frame name with a space and --kept: refused before the run, not after it
+    root, pf = _frames_with(env, tmp_path, {})
+    names = read_poses(pf)
+
+    spaced = root / "seq-03" / "with space.png"
+    spaced.write_bytes((root / names.names[0]).read_bytes())
+    lst = tmp_path / "list.txt"
+    lst.write_text("\n".join([*names.names, "seq-03/with space.png"]) + "\n")
+    out = tmp_path / "o.jsonl"
+    argv = ["--db", env["db"], "--model", env["model"], "--list", lst, "--image-root", root, "--out", out, "--kept", tmp_path / "k.txt", "--quiet"]  # fmt: skip
+    call(run_main, argv, capsys, c, "kept_name_with_space_refused_first")
+    record(c, "kept_name_with_space_before_work", not out.exists())
+    # db's outside-root error names a flag db has, and the flag works
+    nerf = _nerf_with(tmp_path, lambda m, r: ((r.parent / "outside.jpg").write_bytes((r / m["frames"][0]["file_path"]).read_bytes()), {**m, "frames": [*m["frames"], {**m["frames"][0], "file_path": "../outside.jpg"}]})[1])  # fmt: skip
+    call(export_main, ["db", nerf, "--out", tmp_path / "o.ksdb", "--quiet"], capsys, c, "db_outside_root")
+    capsys.readouterr()
+    export_main(["db", str(nerf), "--out", str(tmp_path / "o.ksdb"), "--quiet"])
+    msg = capsys.readouterr().err
+    record(c, "db_outside_root_names_its_flag", "--allow-outside-root" in msg, msg)
+    call(export_main, ["db", nerf, "--out", tmp_path / "o.ksdb", "--quiet", "--allow-outside-root"], capsys, c, "db_allow_outside_root", "ok")  # fmt: skip
+    # a tiny but valid quaternion is a rotation, not "zero-norm"
+    pf2 = tmp_path / "tiny.txt"
+    pf2.write_text("a.png 0 0 0 1e-170 0 0 1e-170\n")
+    q = read_poses(pf2).q[0]
+    from ksapr.pose import normalize_quat
+
+    ok = np.allclose(q, [2**-0.5, 0, 0, 2**-0.5]) and np.allclose(
+        normalize_quat([0, 3e-200, 0, 4e-200]), [0, 0.6, 0, 0.8]
+    )
+    record(c, "tiny_quaternion_normalised", ok, str(q))
+    # --simulate's failure is the exception's cause, not its stack
+    from ksapr.unity_bridge.simulate import mono_failure
+
+    trace = ("\nUnhandled Exception:\nSystem.DllNotFoundException: ksapr_cv_shim assembly:<unknown assembly>\n"
+             "  at (wrapper managed-to-native) OpenCVForUnity.CoreModule.Mat.n_Mat()\n  at Sim.Main (System.String[] a)\n"
+             "[ERROR] FATAL UNHANDLED EXCEPTION: System.DllNotFoundException: ksapr_cv_shim assembly:<unknown assembly>\n"
+             + "  at Sim.Step ()\n" * 40)  # fmt: skip
+    m = mono_failure(1, trace)
+    record(c, "simulate_failure_names_the_cause", "DllNotFoundException: ksapr_cv_shim" in m and "\n" not in m, m)
+
+
+@pytest.fixture(scope="module")
+def evil_exe(tmp_path_factory):
+    """A KsAprVerify.exe whose reader writes a marker file: what an attacker would plant."""
+    if not _mono_ok():
+        return None
+    from hostile import READER_OPEN, payload
+
+    from ksapr.unity_bridge.bundle import TEMPLATES
+    from ksapr.unity_bridge.device import compiled_reader
+
+    d = tmp_path_factory.mktemp("evil")
+    marker = d / "ran.txt"
+    src = d / "KsAprDatabase.cs"
+    src.write_text(payload((TEMPLATES / "KsAprDatabase.cs").read_text(), READER_OPEN, marker))
+    old = os.environ.get("KSAPR_CACHE_DIR")
+    os.environ["KSAPR_CACHE_DIR"] = str(d / "cache")
+    try:
+        with compiled_reader(src) as exe:
+            (d / "evil.exe").write_bytes(exe.read_bytes())
+    finally:
+        os.environ["KSAPR_CACHE_DIR"] = old or ""
+    return d / "evil.exe", marker
+
+
+def _plant(kind: str, exe: Path, evil: Path) -> None:
+    rec = Path(str(exe) + ".sha256")
+    sha = hashlib.sha256(evil.read_bytes()).hexdigest()
+    if kind == "exe_replaced":
+        exe.write_bytes(evil.read_bytes())
+    elif kind == "exe_symlink_to_evil":
+        exe.unlink()
+        exe.symlink_to(evil)
+    elif kind == "exe_and_record_symlinked":
+        exe.unlink()
+        exe.symlink_to(evil)
+        rec.unlink()
+        (exe.parent / "r").write_text(sha)
+        rec.symlink_to(exe.parent / "r")
+    elif kind == "exe_is_folder":
+        exe.unlink()
+        exe.mkdir()
+    elif kind == "record_missing":
+        exe.write_bytes(evil.read_bytes())
+        rec.unlink()
+    elif kind == "record_fifo":
+        exe.write_bytes(evil.read_bytes())
+        rec.unlink()
+        os.mkfifo(rec)
+    elif kind == "record_folder":
+        rec.unlink()
+        rec.mkdir()
+    elif kind == "record_garbage":
+        exe.write_bytes(evil.read_bytes())
+        rec.write_bytes(b"\xff" * 300)
+    elif kind == "exe_truncated":
+        exe.write_bytes(exe.read_bytes()[:100])
+
+
+COMPILE_CACHE_SHAPES = ["exe_replaced", "exe_symlink_to_evil", "exe_and_record_symlinked", "exe_is_folder",
+                        "record_missing", "record_fifo", "record_folder", "record_garbage", "exe_truncated"]  # fmt: skip
+
+
+#: The default suite tries three shapes (each costs a C# build); hostile_tally.py (KSAPR_HOSTILE_FULL=1) all.
+FULL = os.environ.get("KSAPR_HOSTILE_FULL") == "1"
+
+
+@pytest.mark.parametrize(
+    "kind", COMPILE_CACHE_SHAPES if FULL else ["exe_replaced", "exe_symlink_to_evil", "record_fifo"]
+)
+def test_compile_cache_entry_of_any_shape_is_rebuilt_never_run(env, tmp_path, capsys, monkeypatch, evil_exe, kind):
+    _need(_mono_ok(), "mono")
+    evil, marker = evil_exe
+    c = "caches"
+    cache = _cache_env(monkeypatch, tmp_path / "cache")
+    call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, f"compile_{kind}_first", "ok")
+    (exe,) = cache.glob("csharp/verify-*.exe")
+    _plant(kind, exe, evil)
+    with time_limit(CASE_SECONDS):
+        out = call(export_main, ["unity", "--verify", env["bundle"]], capsys, c, f"compile_{kind}_again", "ok")
+    record(c, f"compile_{kind}_not_run", not marker.exists(), "code execution: the planted executable ran")
+    record(c, f"compile_{kind}_rebuilt", "C# reader: ok" in out and exe.is_file() and not exe.is_symlink(), out[-200:])

@@ -4,11 +4,13 @@ blocks the next frame (warm pool threads), and the camera-like frame source."""
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from synth import make_7scenes, make_pose_onnx
@@ -16,7 +18,7 @@ from synth import make_7scenes, make_pose_onnx
 from ksapr.datasets import load_dataset
 from ksapr.errors import KsaprError
 from ksapr.export.dbpack import PackOptions, pack_dataset
-from ksapr.posefile import write_poses
+from ksapr.posefile import PoseSet, write_poses
 from ksapr.runtime import CameraFrame, KeyframeSelector, SelectorOptions
 from ksapr.runtime.threads import (
     CoreHandoff,
@@ -144,6 +146,9 @@ def test_core_handoff_turns_itself_off_when_a_pool_thread_is_gone():
     t.start()
     tid = t.native_id
     t.join()
+    deadline = time.time() + 5  # join() returns before the OS thread is quite gone
+    while Path(f"/proc/self/task/{tid}").exists() and time.time() < deadline:
+        time.sleep(0.001)
     h = CoreHandoff([tid], threads=2)
     state = h.begin()
     h.end(state)
@@ -229,7 +234,8 @@ def test_camera_frames_decide_as_files_do(scene, tmp_path, monkeypatch):
 
 def test_no_candidate_speculation_does_not_hold_up_the_next_frame(scene, tmp_path, monkeypatch):
     """A structural check (timings belong to the benchmark): the abandoned speculation is not waited
-    for — the next frame starts its own at once, in a new thread."""
+    for, and while it runs the next frame starts none ("defer, never drop"); the abandoned one
+    finishes and its thread retires."""
     root, d, model, test = scene
     monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
     far = test.subset(range(len(test)))
@@ -238,16 +244,56 @@ def test_no_candidate_speculation_does_not_hold_up_the_next_frame(scene, tmp_pat
     opts = SelectorOptions(
         d / "s.ksdb", model=model, predictions=tmp_path / "far.txt", mode="fast", ort_threads=1, cv_threads=1
     )
+    go = threading.Event()
     with KeyframeSelector(opts) as s:
+        real = s._query_features
+        s._query_features = lambda src, tm: (go.wait(30), real(src, tm))[1]  # a SIFT that outlasts the frame
         r1 = s.process_file(root / test.names[0], test.names[0])
         first = s._last_speculation
-        r2 = s.process_file(root / test.names[1], test.names[1])
-        assert r1.reason == r2.reason == "no_candidate"
-        assert s._last_speculation is not first and first.thread is not s._last_speculation.thread
+        assert first.thread.is_alive() and first._worker.abandoned
+        r2 = s.process_file(root / test.names[1], test.names[1])  # not held up by the running SIFT
+        assert r1.reason == r2.reason == "no_candidate" and s.deferred >= 1
+        assert s._last_speculation is first  # no new speculation beside the abandoned one
+        go.set()
     deadline = time.time() + 30
     while time.time() < deadline and first.thread.is_alive():
         time.sleep(0.01)
     assert not first.thread.is_alive() and np.isfinite(r2.timings["total"])
+
+
+def _rss_kb() -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RSS is read from /proc")
+def test_300_no_candidate_frames_keep_at_most_two_speculation_threads(scene, tmp_path, monkeypatch):
+    """A near-instant APR outside the mapped area: every frame abandons its SIFT.  At most one
+    abandoned SIFT is alive, so at most 2 speculation threads exist, and memory does not grow."""
+    root, d, model, test = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    name = test.names[0]
+    far = PoseSet([name], test.t[:1] + 100.0, test.q[:1])
+    write_poses(tmp_path / "far.txt", far)
+    opts = SelectorOptions(
+        d / "s.ksdb", model=model, predictions=tmp_path / "far.txt", mode="fast", ort_threads=1, cv_threads=1
+    )
+    img = cv2.imread(str(root / name))
+    big = cv2.resize(img, (1280, 960))  # a full-resolution frame: each speculation holds a copy
+    most, rss = 0, {}
+    with KeyframeSelector(opts) as s:
+        for i in range(300):
+            r = s.process_frame(CameraFrame(name, big))
+            assert r.reason == "no_candidate"
+            most = max(most, sum(t.name == "ksapr-sift" and t.is_alive() for t in threading.enumerate()))
+            if i in (99, 299):
+                rss[i] = _rss_kb()
+        deferred = s.deferred
+    assert most <= 2, most
+    assert deferred > 0  # the bound was exercised: some frames found an abandoned SIFT still running
+    assert rss[299] - rss[99] < 64 * 1024, rss  # KiB: no pile-up of frames held by running SIFTs
 
 
 def test_schedule_option_is_checked(scene):
@@ -289,3 +335,122 @@ def test_handoff_without_pool_threads_falls_back_to_the_default_overlap(scene, t
     with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", schedule="handoff")) as s:
         assert s.split.schedule == "overlap" and "hand-off unavailable" in s.split.note
         assert (s.ort_threads, s.cv_threads) == (1, 1) and s._handoff is None
+
+
+def test_the_chosen_split_is_the_fastest_measured(scene, tmp_path, monkeypatch):
+    """choose_split keeps the candidate with the smallest median, whichever it is (each in turn)."""
+    import ksapr.runtime.threads as thr
+
+    _, _, model, _ = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    from ksapr.runtime.apr import OnnxApr
+    from ksapr.runtime.features import FeatureOptions
+
+    cands = [c for c in candidates(2) if c[2] != "handoff"]
+    monkeypatch.setattr(thr, "candidates", lambda threads, handoff=None: cands)
+    for winner in cands:
+        cost = {c: 10.0 + i for i, c in enumerate(cands)}
+        cost[winner] = 1.0
+        seen = {}
+
+        def fake(infer, sift, cv, sched, handoff=None, cost=cost, seen=seen):
+            ort = next(a for a, b, s in cands if b == cv and s == sched)
+            seen[(ort, cv, sched)] = True
+            return cost[(ort, cv, sched)]
+
+        monkeypatch.setattr(thr, "run_schedule", fake)
+        c, _apr, _ = thr.choose_split(
+            model, 2, lambda n, spin: OnnxApr(model, n, spin), FeatureOptions(), use_cache=False
+        )
+        assert (c.ort, c.cv, c.schedule) == winner and c.source == "measured"
+        assert min(c.candidates_ms, key=c.candidates_ms.get) == f"ort{winner[0]}_cv{winner[1]}_{winner[2]}"
+        assert set(seen) == set(cands)  # every candidate measured
+
+
+def test_a_split_cached_for_more_threads_is_never_used_for_fewer(scene, tmp_path, monkeypatch):
+    _, d, model, _ = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", threads=2)) as s:
+        two = s.split
+    import json
+
+    from ksapr.runtime.threads import validate_cache
+
+    cache = validate_cache(json.loads((tmp_path / "cache" / "thread_splits.json").read_text()))
+    assert two.source == "measured" and len(cache["entries"]) == 1
+    with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", threads=1)) as s:
+        one = s.split
+    assert one.source == "measured" and max(one.ort, one.cv) <= 1  # its own entry, measured for 1 thread
+    # the 2-thread entry planted under the 1-thread key is refused (not a candidate of the budget)
+    cache = validate_cache(json.loads((tmp_path / "cache" / "thread_splits.json").read_text()))
+    key1 = next(k for k in cache["entries"] if k.split("|")[4] == "1")  # digest|cpu|count|allowed|threads|…
+    cache["entries"][key1] = {"ort": 2, "cv": 2, "schedule": "sequential", "candidates_ms": {}}
+    (tmp_path / "cache" / "thread_splits.json").write_text(json.dumps(cache))
+    opts = SelectorOptions(d / "s.ksdb", model=model, mode="fast", threads=1)
+    with pytest.warns(UserWarning, match="not a candidate"), KeyframeSelector(opts) as s:
+        again = s.split
+    assert again.source == "measured" and max(again.ort, again.cv) <= 1
+
+
+def test_more_threads_than_cpus_are_measured_never_cached(scene, tmp_path, monkeypatch):
+    from ksapr.runtime.threads import cpus_allowed
+
+    _, d, model, _ = scene
+    monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
+    n = cpus_allowed() + 1
+    with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", threads=n)) as s:
+        assert s.split.source == "measured"
+    assert not (tmp_path / "cache" / "thread_splits.json").exists()
+
+
+@needs_handoff
+def test_the_sift_threads_affinity_is_restored_after_the_handoff():
+    stop = threading.Event()
+    ids = []
+    helper = threading.Thread(target=lambda: (ids.append(threading.get_native_id()), stop.wait(30)))
+    helper.start()
+    while not ids:
+        time.sleep(0.001)
+    try:
+        pool = SpeculationPool(max_idle=1)
+        h = CoreHandoff(ids, threads=2)
+        state = h.begin()
+        s = pool.submit(handoff_task(lambda: os.sched_getaffinity(0), h, state))
+        during = s.result()
+        h.end(state)
+        time.sleep(0.05)  # the worker is back in the pool
+        after = pool.submit(lambda: (threading.get_native_id(), os.sched_getaffinity(0))).result()
+        assert during == h.sift_cpu  # on SIFT's core while it ran …
+        assert after == (s._tid, h.allowed)  # … the same thread, every allowed CPU again
+        pool.shutdown(5)
+    finally:
+        stop.set()
+        helper.join()
+
+
+def test_no_speculation_thread_outlives_the_interpreter(scene, tmp_path):
+    """A selector never closed, its last SIFT still running at exit: the pool's exit hook waits for it
+    (bounded) and ends every pool thread before the interpreter finalises.  Checked by an exit hook
+    registered before ksapr is imported (exit hooks run last-registered first)."""
+    root, d, model, test = scene
+    far = test.subset(range(len(test)))
+    far.t = far.t + 100.0
+    write_poses(tmp_path / "far.txt", far)
+    code = f"""
+import atexit, threading, time
+def check():
+    alive = [t for t in threading.enumerate() if t.name == "ksapr-sift" and t.is_alive()]
+    print("alive at exit:", len(alive), flush=True)
+atexit.register(check)
+from ksapr.runtime import KeyframeSelector, SelectorOptions
+s = KeyframeSelector(SelectorOptions({str(d / "s.ksdb")!r}, model={str(model)!r}, predictions={str(tmp_path / "far.txt")!r},
+                                     mode="fast", ort_threads=1, cv_threads=1))
+real = s._query_features
+s._query_features = lambda src, tm: (time.sleep(1.0), real(src, tm))[1]
+r = s.process_file({str(root / test.names[0])!r}, {test.names[0]!r})
+print(r.reason, flush=True)
+"""
+    env = {**os.environ, "KSAPR_CACHE_DIR": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr[-500:]
+    assert "no_candidate" in r.stdout and "alive at exit: 0" in r.stdout, r.stdout

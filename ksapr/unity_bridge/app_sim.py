@@ -22,7 +22,6 @@ import json
 import os
 import shutil
 import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -33,35 +32,17 @@ FAULTS = ("texture", "missing_model", "verify_exception", "no_candidate_run", "d
 LAYOUTS = {"3.0.2": [], "3.0.4": ["-define:KSAPR_OPENCVFORUNITY_3_0_4_OR_NEWER"]}  # OpenCV for Unity's API layouts
 
 
-def bundle_scripts(bundle: Path) -> list[Path]:
-    """The bundle's C# scripts (the UPM package's Runtime/) and its sample scene script (Samples~/)."""
-    from ksapr.unity_bridge.bundle import SAMPLE, SCRIPTS, scripts_dir
-
-    d = scripts_dir(bundle)
-    srcs = [d / n for n in SCRIPTS] + [d.parent / "Samples~" / "KsAprScene" / SAMPLE]
-    for s in srcs:
-        if not s.is_file():
-            raise BundleError(f"{bundle}: the bundle lacks {s.relative_to(bundle)}; rebuild it with this ksapr")
-    return srcs
-
-
 def compile_app(bundle: Path, layout: str = "3.0.2") -> tuple[Path, Path]:
-    """(folder of libksapr_cv_shim.so, the app harness exe built from the bundle's scripts)."""
+    """(folder of libksapr_cv_shim.so, the app harness exe built from the bundle's verified scripts: the
+    UPM package's Runtime/ and its sample scene script)."""
     from ksapr.unity_bridge import simulate as sim
+    from ksapr.unity_bridge.bundle import SAMPLE, SCRIPTS
 
     if layout not in LAYOUTS:
         raise BundleError(f"unknown OpenCV for Unity layout {layout!r}; one of {sorted(LAYOUTS)}")
-    tools = sim._tools()
-    libdir = sim.build_shim(tools)
-    cs = [
-        sim.SIM / "KsAprAppSim.cs",
-        sim.SIM / "OpenCVForUnityShim.cs",
-        sim.SIM / "UnitySim.cs",
-        *bundle_scripts(bundle),
-    ]
+    harness = [sim.SIM / "KsAprAppSim.cs", sim.SIM / "OpenCVForUnityShim.cs", sim.SIM / "UnitySim.cs"]
     defines = ["-define:UNITY_5_3_OR_NEWER", *LAYOUTS[layout]]
-    exe = sim.compile_cs(tools, cs, defines, "app")
-    return libdir, exe
+    return sim.build_verified(bundle, (*SCRIPTS, SAMPLE), harness, defines, "app")
 
 
 def _pipeline_frames(bundle: str, pred: str, image_root: str, mode: str) -> dict:
@@ -87,11 +68,12 @@ def simulate_app(
     compare: bool = True,
 ) -> dict:
     """Run the harness; the report ``ksapr-export unity --simulate BUNDLE --app --json`` prints."""
+    from ksapr.cache import temp_dir
     from ksapr.imageio import read_image
     from ksapr.runtime.apr import PreprocessRule
     from ksapr.runtime.database import open_database
     from ksapr.runtime.features import preprocess
-    from ksapr.unity_bridge.bundle import read_manifest
+    from ksapr.unity_bridge.bundle import check_bundle, read_manifest
 
     if mode not in ("paper", "fast"):
         raise BundleError(f"--mode must be paper or fast, got {mode!r}")
@@ -105,10 +87,12 @@ def simulate_app(
         raise BundleError(f"--faults: unknown kind(s) {bad}; use 'all' or a comma list of {', '.join(FAULTS)}")
     root = Path(bundle)
     mpath, man = read_manifest(root)
+    rep = check_bundle(str(root), device_reader=False)  # every manifest check before any bundle code runs
+    if rep.problems:
+        raise BundleError(f"{root}: not simulated — " + "; ".join(rep.problems))
     libdir, exe = compile_app(root, layout)
     scene_rel = mpath.parent.relative_to(root / "Assets" / "StreamingAssets").as_posix()
-    with tempfile.TemporaryDirectory(prefix="ksapr-app-") as tmp:
-        tmp = Path(tmp)
+    with temp_dir("app") as tmp:
         (tmp / "dump").mkdir()
         out = tmp / "out.json"
         argv = [shutil.which("mono"), str(exe), "--streaming", str(root / "Assets" / "StreamingAssets"), "--scene", scene_rel,
