@@ -53,3 +53,12 @@ class InputError(KsaprError):
 
 class OutputPathError(KsaprError):
     """An output path cannot be written without destroying something the command did not create."""
+
+
+class ParameterError(KsaprError, ValueError):
+    """An option or stored value is outside its valid range (:mod:`ksapr.params`)."""
+
+
+class ModelLoadError(ModelExportError):
+    """An exported model cannot be loaded at run time (missing file, onnxruntime refuses it).  A subclass of
+    :class:`ModelExportError`, so code catching that one keeps working."""

@@ -10,7 +10,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from ksapr.errors import KsaprError
+from ksapr.errors import ParameterError
+
+__all__ = [
+    "DEFAULT_PARAMS",
+    "D_TH_RANGE",
+    "GAMMA_RANGE",
+    "KS_DEFAULTS",
+    "RATIO_RANGE",
+    "KsParams",
+    "ParameterError",
+    "is_keyframe",
+]
 
 #: Bounds shared by every consumer.  d_th in scene units (metres for 7-Scenes / Cambridge).
 D_TH_RANGE = (1e-6, 1e6)
@@ -18,8 +29,12 @@ GAMMA_RANGE = (1, 1_000_000)
 RATIO_RANGE = (0.0, 1.0)  # exclusive low, inclusive high
 
 
-class ParameterError(KsaprError, ValueError):
-    """An option or stored value is outside its valid range."""
+def is_keyframe(matches: int, gamma: int) -> bool:
+    """The KS-APR decision (paper §3.4): a frame is a keyframe iff its good matches reach γ (``matches >= gamma``).
+
+    The one place the rule is written: the runtime (:meth:`ksapr.runtime.selector.KeyframeSelector.verify`),
+    γ calibration (:mod:`ksapr.runtime.calibration`) and the demo's γ sweep call it."""
+    return matches >= gamma
 
 
 @dataclass(frozen=True)

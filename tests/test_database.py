@@ -234,6 +234,11 @@ def test_calibrate_gamma_is_the_max_over_far_pairs_only():
     assert {(i, j): c for i, j, c in cal.pair_counts} == counts  # every pair counted exactly
     assert cal.suggested_gamma == cal.max == max(counts.values())
     assert cal.p50 == float(np.percentile(list(counts.values()), 50))
+    from ksapr.runtime.calibration import far_pairs_kept
+
+    top = max(counts.values())  # the one rule (matches >= gamma): at γ = max the pairs reaching it are kept
+    assert far_pairs_kept(cal, top) == sum(c == top for c in counts.values()) >= 1
+    assert far_pairs_kept(cal, top + 1) == 0 and far_pairs_kept(cal, 0) == len(far)
 
 
 def test_calibrate_gamma(seven, tmp_path, capsys):

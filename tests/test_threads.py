@@ -249,11 +249,11 @@ def test_no_candidate_speculation_does_not_hold_up_the_next_frame(scene, tmp_pat
         real = s._query_features
         s._query_features = lambda src, tm: (go.wait(30), real(src, tm))[1]  # a SIFT that outlasts the frame
         r1 = s.process_file(root / test.names[0], test.names[0])
-        first = s._last_speculation
+        first = s.schedule.last_speculation
         assert first.thread.is_alive() and first._worker.abandoned
         r2 = s.process_file(root / test.names[1], test.names[1])  # not held up by the running SIFT
         assert r1.reason == r2.reason == "no_candidate" and s.deferred >= 1
-        assert s._last_speculation is first  # no new speculation beside the abandoned one
+        assert s.schedule.last_speculation is first  # no new speculation beside the abandoned one
         go.set()
     deadline = time.time() + 30
     while time.time() < deadline and first.thread.is_alive():
@@ -316,13 +316,13 @@ def test_handoff_decides_as_paper_does(scene, tmp_path, monkeypatch):
         opts = SelectorOptions(d / "s.ksdb", model=busy, predictions=d / "gt.txt", mode=mode, schedule=sched)
         with KeyframeSelector(opts) as s:
             if mode == "fast":
-                assert s.split.schedule == "handoff" and s._handoff.workers, s.split.note
-                assert (s.ort_threads, s.cv_threads) == (2, 1) and not s.apr.spinning
+                assert s.split.schedule == "handoff" and s.schedule.handoff.workers, s.split.note
+                assert (s.ort_threads, s.cv_threads) == (2, 1) and not s.apr.model.spinning
             else:
-                assert s.apr.spinning  # sequential: the APR has the cores to itself
+                assert s.apr.model.spinning  # sequential: the APR has the cores to itself
             out[mode] = [s.process_frame(CameraFrame.from_file(root / n, n)) for n in test.names]
             if mode == "fast":
-                assert s._handoff.error is None
+                assert s.schedule.handoff.error is None
     key = [[(r.keyframe, r.reason, r.matches, r.db_index) for r in out[m]] for m in ("paper", "fast")]
     assert key[0] == key[1] and any(r.matches for r in out["fast"])
 
@@ -334,7 +334,7 @@ def test_handoff_without_pool_threads_falls_back_to_the_default_overlap(scene, t
     monkeypatch.setenv("KSAPR_CACHE_DIR", str(tmp_path / "cache"))
     with KeyframeSelector(SelectorOptions(d / "s.ksdb", model=model, mode="fast", schedule="handoff")) as s:
         assert s.split.schedule == "overlap" and "hand-off unavailable" in s.split.note
-        assert (s.ort_threads, s.cv_threads) == (1, 1) and s._handoff is None
+        assert (s.ort_threads, s.cv_threads) == (1, 1) and s.schedule.name != "handoff"
 
 
 def test_the_chosen_split_is_the_fastest_measured(scene, tmp_path, monkeypatch):

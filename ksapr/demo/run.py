@@ -13,6 +13,7 @@ import numpy as np
 
 from ksapr.cli_util import accuracy_table, add_json, add_quiet, cli_entry, dumps, make_parser
 from ksapr.io import atomic_write_text
+from ksapr.params import is_keyframe
 
 SCENE = "ksapr-room"
 
@@ -238,7 +239,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, progress: bool = Tru
     ):
         if g is None:
             continue
-        keep = [r for r in fast if r.matches is not None and r.matches >= g]
+        keep = [r for r in fast if r.matches is not None and is_keyframe(r.matches, g)]
         acc = summarize(keep, te.poses).all if keep else None
         gamma_sweep.append(
             {

@@ -201,7 +201,7 @@ def _run_bench(o: BenchOptions, db) -> BenchReport:
     if o.model is None:
         apr = None
     elif "paper" in sels and sels["paper"].ort_threads == o.threads:
-        apr = sels["paper"].apr
+        apr = sels["paper"].apr.model
     else:
         apr = OnnxApr(o.model, o.threads, spinning=True)  # alone: the cores are its own
     results = {m: [] for m in o.modes}

@@ -6,7 +6,7 @@ import contextlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -20,9 +20,9 @@ from ksapr.imageio import read_image
 from ksapr.io import check_output
 from ksapr.params import DEFAULT_PARAMS, KsParams
 from ksapr.pose import MAX_ABS_POSITION
+from ksapr.runtime.calibration import GammaCalibration, calibrate_gamma
 from ksapr.runtime.database import decode_stored_image
 from ksapr.runtime.features import FeatureExtractor, FeatureOptions, preprocess
-from ksapr.runtime.matching import count_good_matches_gemm
 from ksapr.schema.layout import ENCODING_IDS, KEYPOINT_DTYPES
 
 ENCODINGS = tuple(ENCODING_IDS)  # from ksdb.fbs (ksapr.schema.layout)
@@ -153,57 +153,6 @@ def _process(job):
     # Features of the image *as stored*, so re-extraction at run time sees identical descriptors.
     kp, desc = _EXTRACTOR(decode_stored_image(blob, opts.encoding, (gray.shape[1], gray.shape[0])))
     return blob, kp, desc
-
-
-@dataclass
-class GammaCalibration:
-    """Paper §3.5: good-match counts between training pairs farther apart than d_th."""
-
-    pairs: int
-    suggested_gamma: int | None  # the maximum (the paper's rule); None without pairs
-    d_th: float
-    ratio: float
-    seed: int
-    max: int | None = None
-    p50: float | None = None
-    p90: float | None = None
-    p99: float | None = None
-    note: str = ""
-    pair_counts: list[tuple[int, int, int]] = field(default_factory=list)  # (i, j, good matches) per drawn pair
-
-    def to_dict(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if v is not None or k == "suggested_gamma"}
-
-
-def calibrate_gamma(
-    positions: np.ndarray,
-    descriptors: list[np.ndarray],
-    d_th: float,
-    ratio: float,
-    max_pairs: int = 200,
-    seed: int = 0,
-) -> GammaCalibration:
-    """Paper §3.5: γ = the maximum good-match count between training pairs farther apart than d_th.
-
-    Pairs are drawn at random (seeded) among those farther apart than ``d_th``; at most
-    ``max_pairs``.  Returns the suggestion and the distribution's percentiles."""
-    n = len(positions)
-    rng = np.random.default_rng(seed)
-    pairs: set[tuple[int, int]] = set()
-    for _ in range(50 * max_pairs):
-        if len(pairs) >= max_pairs or n < 2:
-            break
-        i, j = (int(v) for v in rng.integers(0, n, 2))
-        if i != j and np.linalg.norm(positions[i] - positions[j]) > d_th:
-            pairs.add((min(i, j), max(i, j)))
-    drawn = sorted(pairs)
-    counts = np.array([count_good_matches_gemm(descriptors[i], descriptors[j], ratio) for i, j in drawn])
-    if len(counts) == 0:
-        return GammaCalibration(0, None, d_th, ratio, seed, note=f"no image pairs farther apart than d_th={d_th}")
-    p = {f"p{k}": float(np.percentile(counts, k)) for k in (50, 90, 99)}
-    per_pair = [(i, j, int(c)) for (i, j), c in zip(drawn, counts)]
-    return GammaCalibration(len(counts), int(counts.max()), d_th, ratio, seed, max=int(counts.max()), **p,
-                            pair_counts=per_pair)  # fmt: skip
 
 
 def die_with_parent() -> None:

@@ -13,14 +13,16 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
-from ksapr.errors import KsaprError, ModelExportError
-from ksapr.imageio import MAX_FILE_BYTES, check_image_bytes, decode_checked, read_file_bounded
+from ksapr.errors import KsaprError, ModelExportError, ModelLoadError
+from ksapr.imageio import MAX_FILE_BYTES, check_image_bytes, decode_checked, read_file_bounded, read_image
 from ksapr.posefile import PoseSet, read_poses
 
 META_PREFIX = "ksapr."
@@ -95,9 +97,9 @@ class PreprocessRule:
                 raise TypeError("size and short_side must be integers")
             return cls(d["rule"], tuple(size), short)
         except (ValueError, KeyError, TypeError, OverflowError, RecursionError) as e:
-            raise ModelExportError(f"model metadata 'ksapr.preprocess' is malformed: {s[:200]!r} ({e})") from None
+            raise ModelLoadError(f"model metadata 'ksapr.preprocess' is malformed: {s[:200]!r} ({e})") from None
         except ModelExportError as e:
-            raise ModelExportError(f"model metadata 'ksapr.preprocess' {s[:200]!r}: {e}") from None
+            raise ModelLoadError(f"model metadata 'ksapr.preprocess' {s[:200]!r}: {e}") from None
 
     def needed_source_size(self) -> tuple[int, int]:
         """(short, long) side a source image needs so this rule only ever shrinks it."""
@@ -167,20 +169,20 @@ def read_model_info(session, path) -> ModelInfo:
     meta = dict(session.get_modelmeta().custom_metadata_map)
     m = {k[len(META_PREFIX) :]: v for k, v in meta.items() if k.startswith(META_PREFIX)}
     if "preprocess" not in m:
-        raise ModelExportError(
+        raise ModelLoadError(
             f"{path}: no 'ksapr.preprocess' metadata; export the model with ksapr-export model "
             "(the runtime does not guess resize/crop rules)"
         )
     ins = session.get_inputs()
     outs = [o.name for o in session.get_outputs()]
     if len(ins) != 1:
-        raise ModelExportError(f"{path}: expected one input, found {[i.name for i in ins]}")
+        raise ModelLoadError(f"{path}: expected one input, found {[i.name for i in ins]}")
     if "pose" not in outs:
-        raise ModelExportError(f"{path}: no output named 'pose' (outputs: {outs})")
+        raise ModelLoadError(f"{path}: no output named 'pose' (outputs: {outs})")
     try:
         rule = PreprocessRule.from_json(m["preprocess"])
     except ModelExportError as e:
-        raise ModelExportError(f"{path}: {e}") from None
+        raise ModelLoadError(f"{path}: {e}") from None
     check_input_shape(ins[0].shape, rule, path)
     return ModelInfo(
         m.get("architecture", "unknown"),
@@ -198,10 +200,10 @@ def check_input_shape(shape, rule: PreprocessRule, path) -> None:
     metadata's input size (a symbolic dimension accepts it)."""
     shape = list(shape or [])
     if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
-        raise ModelExportError(f"{path}: the graph's input is {shape}, expected [N, 3, H, W]")
+        raise ModelLoadError(f"{path}: the graph's input is {shape}, expected [N, 3, H, W]")
     hw = shape[2:]
     if any(isinstance(v, int) and v != want for v, want in zip(hw, rule.size)):
-        raise ModelExportError(
+        raise ModelLoadError(
             f"{path}: metadata 'ksapr.preprocess' says input {list(rule.size)}, the graph takes {hw}; "
             "re-export the model (ksapr-export model)"
         )
@@ -219,7 +221,7 @@ class OnnxApr:
 
         self.path = Path(path)
         if not self.path.is_file():
-            raise ModelExportError(f"{self.path}: no such model file")
+            raise ModelLoadError(f"{self.path}: no such model file")
         so = ort.SessionOptions()
         so.intra_op_num_threads = threads or 0
         so.inter_op_num_threads = 1
@@ -232,7 +234,7 @@ class OnnxApr:
         try:
             self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
-            raise ModelExportError(f"{self.path}: onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
+            raise ModelLoadError(f"{self.path}: onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
         self.info = read_model_info(self.session, self.path)
 
     def preprocess(self, bgr: np.ndarray) -> np.ndarray:
@@ -245,6 +247,23 @@ class OnnxApr:
     def infer(self, tensor: np.ndarray) -> np.ndarray:
         """``[N,3,H,W]`` → ``[N,7]`` raw pose output."""
         return self.session.run([self.info.output_name], {self.info.input_name: tensor})[0]
+
+    @property
+    def model(self) -> OnnxApr:
+        return self
+
+    def read(self, path: str | os.PathLike) -> np.ndarray:
+        return self.decode(path)
+
+    def predict_frame(self, image: np.ndarray, name: str, timings: dict) -> np.ndarray:
+        """:class:`AprSource`: preprocess (``apr_preprocess``) and inference (``apr``), timed."""
+        t0 = time.perf_counter()
+        x = self.preprocess(image)
+        t1 = time.perf_counter()
+        out = self.infer(x)
+        timings["apr_preprocess"] = 1e3 * (t1 - t0)
+        timings["apr"] = 1e3 * (time.perf_counter() - t1)
+        return out
 
 
 class PoseFileApr:
@@ -260,3 +279,52 @@ class PoseFileApr:
         if i is None:
             raise KsaprError(f"no prediction for frame {name!r} in {self.poses.source}")
         return np.concatenate([self.poses.t[i], self.poses.q[i]])
+
+    model = None  # no network runs: nothing to overlap the query SIFT with
+
+    def read(self, path: str | os.PathLike) -> np.ndarray:
+        return read_image(path)
+
+    def predict_frame(self, image: np.ndarray, name: str, timings: dict) -> np.ndarray:
+        """:class:`AprSource`: the stored prediction of frame ``name`` (the look-up timed as ``apr``)."""
+        t0 = time.perf_counter()
+        out = self.predict(name)
+        timings["apr"] = 1e3 * (time.perf_counter() - t0)
+        return out
+
+
+class ReplayedModelApr:
+    """The model runs (and is timed) on every frame, but the pose file's predictions drive retrieval:
+    benchmarking an untrained model with the decisions of trained predictions."""
+
+    def __init__(self, model: OnnxApr, poses: PoseFileApr):
+        self.model, self.poses = model, poses
+
+    def read(self, path: str | os.PathLike) -> np.ndarray:
+        return self.model.decode(path)
+
+    def predict_frame(self, image: np.ndarray, name: str, timings: dict) -> np.ndarray:
+        self.model.predict_frame(image, name, timings)
+        return self.poses.predict(name)
+
+
+@runtime_checkable
+class AprSource(Protocol):
+    """Where a frame's pose comes from (:class:`OnnxApr`, :class:`PoseFileApr`, :class:`ReplayedModelApr`).
+
+    ``model``: the ONNX model that runs on every frame, or None (then nothing runs beside the query
+    SIFT, so it is not speculated); ``read(path)``: the source's view of an image file;
+    ``predict_frame(image, name, timings)``: the raw 7-vector pose, its stages timed into ``timings``."""
+
+    model: OnnxApr | None
+
+    def read(self, path: str | os.PathLike) -> np.ndarray: ...
+
+    def predict_frame(self, image: np.ndarray, name: str, timings: dict) -> np.ndarray: ...
+
+
+def apr_source(model: OnnxApr | None, poses: PoseFileApr | None) -> AprSource:
+    """The source of a selector given its model and / or pose file (at least one)."""
+    if model is None:
+        return poses
+    return model if poses is None else ReplayedModelApr(model, poses)

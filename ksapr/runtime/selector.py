@@ -25,25 +25,15 @@ import numpy as np
 
 from ksapr.errors import DatabaseFormatError, KsaprError
 from ksapr.imageio import read_image
-from ksapr.params import DEFAULT_PARAMS
+from ksapr.params import DEFAULT_PARAMS, is_keyframe
 from ksapr.posefile import PoseSet
-from ksapr.runtime.apr import OnnxApr, PoseFileApr
+from ksapr.runtime.apr import AprSource, OnnxApr, PoseFileApr, apr_source
 from ksapr.runtime.conventions import check_conventions
 from ksapr.runtime.database import Database, open_database
 from ksapr.runtime.features import FeatureExtractor, preprocess
 from ksapr.runtime.matching import BFMatcher, GemmMatcher
 from ksapr.runtime.retrieval import PoseRetriever, RetrievalOptions
-from ksapr.runtime.threads import (
-    SCHEDULES,
-    CoreHandoff,
-    Speculation,
-    SplitChoice,
-    build_pool,
-    choose_split,
-    default_threads,
-    handoff_supported,
-    handoff_task,
-)
+from ksapr.runtime.threads import SCHEDULES, build_schedule
 
 STAGES = (
     "decode",
@@ -180,12 +170,29 @@ def _now() -> float:
     return time.perf_counter()
 
 
+def _is_image(image) -> bool:
+    """A frame the pipeline can run: a uint8 gray or colour array of at least 8×8 pixels."""
+    return (
+        isinstance(image, np.ndarray)
+        and image.dtype == np.uint8
+        and image.ndim in (2, 3)
+        and image.shape[0] >= 8
+        and image.shape[1] >= 8
+    )
+
+
 class KeyframeSelector:
     """Runs KS-APR frame by frame.  Use as a context manager, or call :meth:`close`.
 
     Public API: :meth:`process` (a decoded frame), :meth:`process_file` (an image file),
-    :meth:`close`; attributes ``d_th``, ``gamma``, ``ratio`` (in force), ``feature_options``,
-    ``ort_threads``, ``cv_threads``, ``db`` (the open database)."""
+    :meth:`process_frame` (a camera frame), :meth:`verify` (the paper's algorithm on a given pose:
+    retrieval → match → decision), :meth:`close`; attributes ``d_th``, ``gamma``, ``ratio`` (in force),
+    ``feature_options``, ``ort_threads``, ``cv_threads``, ``split``, ``db`` (the open database), ``apr``
+    (the :class:`~ksapr.runtime.apr.AprSource`), ``schedule`` (the
+    :class:`~ksapr.runtime.threads.Schedule`), ``deferred``.
+
+    A frame is: the APR source's pose (``apr``), run beside the query SIFT as ``schedule`` says, then
+    :meth:`verify`."""
 
     def __init__(self, options: SelectorOptions):
         self.options = o = options
@@ -193,59 +200,33 @@ class KeyframeSelector:
         self.db = open_database(o.database) if self._owns_db else o.database
         self.params = self.db.params.override(o.d_th, o.gamma, o.ratio)
         self.d_th, self.gamma, self.ratio = self.params.d_th, self.params.gamma, self.params.ratio
-        schedule = o.schedule or ("overlap" if o.mode == Mode.FAST else "sequential")
-        ort_t, cv_t = default_threads(schedule, o.threads)
-        self.ort_threads = o.ort_threads or ort_t
-        self.cv_threads = o.cv_threads or cv_t
-        explicit = o.ort_threads is not None or o.cv_threads is not None or o.schedule is not None
-        self.split = SplitChoice(self.ort_threads, self.cv_threads, schedule, "explicit" if explicit else "default")
-        workers: list[int] = []
         self.retriever = PoseRetriever(
             self.db.positions, self.db.rotations, RetrievalOptions(self.d_th, o.quat_distance)
         )
         self.feature_options = self.db.feature_options
         self._query_sift = FeatureExtractor(self.feature_options)
         self._db_sift = FeatureExtractor(self.feature_options)
-        self.replay = PoseFileApr(o.predictions) if o.predictions is not None else None
-        if o.model is not None:
-            if o.mode == Mode.FAST and o.auto_split and not explicit:
-                self.split, self.apr, workers = choose_split(
-                    o.model, o.threads, lambda n, spin: OnnxApr(o.model, n, spin), self.feature_options,
-                    sample=self._sample(),
-                )  # fmt: skip
-                self.ort_threads, self.cv_threads = self.split.ort, self.split.cv
-            elif schedule == "handoff":
-                workers, self.apr, _ = build_pool(lambda n, spin: OnnxApr(o.model, n, spin), self.ort_threads)
-            else:  # the APR has the cores to itself only when nothing runs beside it
-                self.apr = OnnxApr(o.model, self.ort_threads, spinning=schedule == "sequential")
-            if self.replay is None:
-                check_conventions(
-                    self.apr.info.conventions(), self.db.metadata, allow_mismatch=o.allow_convention_mismatch
-                )
-        else:
-            self.apr = self.replay
+        replay = PoseFileApr(o.predictions) if o.predictions is not None else None
+        self.schedule, model = build_schedule(
+            o.model, o.threads, lambda n, spin: OnnxApr(o.model, n, spin), self.feature_options,
+            fast=o.mode == Mode.FAST, schedule=o.schedule, ort_threads=o.ort_threads, cv_threads=o.cv_threads,
+            auto_split=o.auto_split, sample=self._sample,
+        )  # fmt: skip
+        self.split = self.schedule.split
+        self.ort_threads, self.cv_threads = self.split.ort, self.split.cv
+        if model is not None and replay is None:
+            check_conventions(model.info.conventions(), self.db.metadata, allow_mismatch=o.allow_convention_mismatch)
+        self.apr: AprSource = apr_source(model, replay)
         self.use_db_features = o.mode == Mode.FAST and self.db.has_features
         # The match runs after the APR and the query SIFT are done: it may use the whole budget.
         self.matcher = BFMatcher() if o.mode == Mode.PAPER else GemmMatcher(o.threads)
-        # Speculative query SIFT (fast, overlapped split, an ONNX APR to overlap with): warm pool threads.
-        self._speculate = o.mode == Mode.FAST and self.split.overlap and isinstance(self.apr, OnnxApr)
-        self._last_speculation: Speculation | None = None
-        self.deferred = 0  # fast frames whose query SIFT ran after the APR (an abandoned one still ran)
-        # The hand-off needs the APR pool's thread ids; without them the schedule is a plain overlap.
-        self._handoff = (
-            CoreHandoff(workers, o.threads) if self._speculate and self.split.schedule == "handoff" else None
-        )
-        if self.split.schedule == "handoff" and (self._handoff is None or not self._handoff.enabled):
-            # Two APR threads beside SIFT, unpinned, are the worst split: fall back to the default overlap.
-            self._handoff = None
-            if isinstance(self.apr, OnnxApr) and o.ort_threads is None:
-                self.ort_threads, self.cv_threads = default_threads("overlap", o.threads)
-                self.apr = OnnxApr(o.model, self.ort_threads)
-            why = "no pool thread ids" if handoff_supported() else "needs Linux /proc, sched_setaffinity, 2+ CPUs"
-            self.split = SplitChoice(self.ort_threads, self.cv_threads, "overlap", self.split.source,
-                                     self.split.candidates_ms, f"hand-off unavailable here ({why})")  # fmt: skip
         cv2.setNumThreads(self.cv_threads)
         self.matcher.count(np.zeros((2, 128), np.uint8), np.ones((2, 128), np.uint8), 0.7)  # warm-up
+
+    @property
+    def deferred(self) -> int:
+        """Fast frames whose query SIFT ran after the APR (an abandoned one still ran)."""
+        return self.schedule.deferred
 
     def _sample(self) -> np.ndarray | None:
         """A stored database image with the median stored keypoint count (the middle one without stored
@@ -273,20 +254,6 @@ class KeyframeSelector:
         tm["query_features"] = 1e3 * (_now() - t1)
         return kp, de
 
-    def _predict(self, bgr: np.ndarray, name: str, tm: dict) -> np.ndarray:
-        if isinstance(self.apr, PoseFileApr):
-            t0 = _now()
-            out = self.apr.predict(name)
-            tm["apr"] = 1e3 * (_now() - t0)
-            return out
-        t0 = _now()
-        x = self.apr.preprocess(bgr)
-        t1 = _now()
-        out = self.apr.infer(x)
-        tm["apr_preprocess"] = 1e3 * (t1 - t0)
-        tm["apr"] = 1e3 * (_now() - t1)
-        return out if self.replay is None else self.replay.predict(name)
-
     def process_file(self, path: str | os.PathLike, name: str | None = None) -> FrameResult:
         """Decode an image file, then run the frame; an unreadable file gives ``bad_image``.
 
@@ -296,24 +263,24 @@ class KeyframeSelector:
         In ``fast`` mode the SIFT branch decodes in its own thread, concurrently with the APR."""
         name = name if name is not None else Path(path).name
         t0 = _now()
-        onnx = isinstance(self.apr, OnnxApr)
-        # False: tried and deferred (the frame computes its SIFT after the APR, if needed)
-        pending = (self._speculation(str(path)) or False) if self._speculate else None
+        from_file = str(path) if self.apr.model is not None else None  # SIFT decodes the file itself
+        ticket = self.schedule.begin_frame(self._query_features, from_file) if from_file else None
         try:
-            img = self.apr.decode(path) if onnx else read_image(path)
+            img = self.apr.read(path)
             err = None
         except KsaprError as e:  # missing, not a regular file, too large, lying header, undecodable
             img, err = None, str(e)
         dt = 1e3 * (_now() - t0)
         if img is None:
-            if pending:
-                self._release(pending)
+            if ticket is not None:
+                self.schedule.apr_done(ticket)
+                self.schedule.abandon(ticket)
             return FrameResult(name, False, Reason.BAD_IMAGE, timings={"decode": dt, "total": dt}, error=err)
-        return self._guarded(img, name, t0, {"decode": dt}, pending, str(path) if onnx else None)
+        return self._frame(img, name, t0, {"decode": dt}, ticket, from_file)
 
     def process(self, image: np.ndarray, name: str) -> FrameResult:
         """One decoded frame (uint8 BGR or gray image).  Never raises on bad frame data."""
-        return self._guarded(image, name, _now(), {}, None, None)
+        return self._frame(image, name, _now(), {}, None, None)
 
     def process_frame(self, frame: CameraFrame) -> FrameResult:
         """A camera-like frame: decoded pixels, as the phone's camera hands them over (so the timed
@@ -321,95 +288,72 @@ class KeyframeSelector:
         as is; ``bgr`` (any size) feeds the APR.  Decisions are those of :meth:`process` on the same
         pixels."""
         color = frame.bgr if frame.bgr is not None else frame.luma
-        return self._guarded(color, frame.name, _now(), {}, None, frame.luma)
+        return self._frame(color, frame.name, _now(), {}, None, frame.luma)
 
-    def _speculation(self, src) -> tuple[Speculation, dict, object] | None:
-        """Start this frame's query SIFT in a pool thread: (the speculation, its timings, hand-off
-        state) — or None, deferred, while an abandoned SIFT still runs ("defer, never drop",
-        :class:`~ksapr.runtime.threads.SpeculationPool`): the frame then computes its query SIFT after
-        the APR, only if retrieval finds a candidate.  Decisions are the same either way."""
-        if self._last_speculation is not None and not self._last_speculation.future.done():
-            self._last_speculation.abandon()  # never reached here normally: a frame's result is awaited or abandoned
-        state = self._handoff.begin() if self._handoff is not None else None
-        ftm: dict[str, float] = {}  # filled by the SIFT thread
-        s = Speculation.start(handoff_task(self._query_features, self._handoff, state), src, ftm)
-        if s is None:
-            if self._handoff is not None:
-                self._handoff.end(state)
-            self.deferred += 1
-            return None
-        self._last_speculation = s
-        return s, ftm, state
-
-    def _release(self, pending, abandon: bool = True) -> None:
-        """The APR is done with the cores (hand-off); ``abandon``: the speculation's result is not needed."""
-        if self._handoff is not None:
-            self._handoff.end(pending[2])
-        if abandon:
-            pending[0].abandon()
-
-    def _guarded(self, image, name: str, t0: float, tm: dict, pending, features_from) -> FrameResult:
+    def _frame(self, image, name: str, t0: float, tm: dict, ticket, features_from) -> FrameResult:
+        """APR source + schedule + :meth:`verify`; a failing frame becomes its :class:`FrameResult`."""
         if cv2.getNumThreads() != self.cv_threads:
             cv2.setNumThreads(self.cv_threads)  # process-global; selectors with other splits may share it
+        src = image if features_from is None else features_from
         try:
-            r = self._run(image, name, tm, pending, features_from)
+            if not _is_image(image):
+                desc = getattr(image, "shape", type(image).__name__)
+                r = FrameResult(name, False, Reason.BAD_IMAGE, error=f"expected a uint8 image, got {desc}")
+            else:
+                if ticket is None:
+                    ticket = self.schedule.begin_frame(self._query_features, src)
+                try:
+                    pose = self.apr.predict_frame(image, name, tm)
+                finally:
+                    self.schedule.apr_done(ticket)
+
+                def query():
+                    kp_de = ticket.query_features(lambda: self._query_features(src, tm))
+                    tm.update(ticket.timings)  # the SIFT thread's stages, if it ran there
+                    return kp_de[1]
+
+                r = self.verify(pose, query, name=name, timings=tm)
         except DatabaseFormatError as e:  # a stored image / feature block failed its checksum on first read
             r = FrameResult(name, False, Reason.BAD_DATABASE, error=str(e))
         except Exception as e:  # one bad frame must not stop the loop
             r = FrameResult(name, False, Reason.BAD_IMAGE, error=f"{type(e).__name__}: {e}")
+        finally:
+            if ticket is not None:
+                self.schedule.abandon(ticket)  # a no-op once its result was used
         r.timings = tm
         tm["total"] = 1e3 * (_now() - t0)
         return r
 
-    def _run(self, image: np.ndarray, name: str, tm: dict, pending=None, features_from=None) -> FrameResult:
-        if (
-            not isinstance(image, np.ndarray)
-            or image.dtype != np.uint8
-            or image.ndim not in (2, 3)
-            or image.shape[0] < 8
-            or image.shape[1] < 8
-        ):
-            desc = getattr(image, "shape", type(image).__name__)
-            return FrameResult(name, False, Reason.BAD_IMAGE, error=f"expected a uint8 image, got {desc}")
-        if pending is None and self._speculate:
-            pending = self._speculation(image if features_from is None else features_from)
-        # else: paper mode, a sequential split, or a pose file: SIFT only once there is a candidate
-        fut, ftm = pending[:2] if pending else (None, None)
-        try:
-            out = np.asarray(self._predict(image, name, tm), dtype=np.float64).reshape(-1)
-        except BaseException:
-            if pending:
-                self._release(pending)
-            raise
-        if pending:
-            self._release(pending, abandon=False)
+    def verify(self, pose, query_features, name: str = "", timings: dict | None = None) -> FrameResult:
+        """The paper's algorithm on one predicted pose (the twin of C# ``KsAprPipeline.Verify``):
+        pose-based retrieval → features → match + ratio test → keyframe iff good matches ≥ γ
+        (:func:`ksapr.params.is_keyframe`).
+
+        ``pose``: the raw 7-vector ``(x, y, z, qw, qx, qy, qz)`` (the quaternion need not be unit);
+        ``query_features``: the query's SIFT descriptors (an ``[N, 128]`` uint8 array), or a callable
+        returning them — called only when retrieval finds a candidate.  Stage timings go into
+        ``timings`` (ms).  Raises :class:`~ksapr.errors.DatabaseFormatError` when a stored block fails
+        its checksum."""
+        tm = {} if timings is None else timings
+        out = np.asarray(pose, dtype=np.float64).reshape(-1)
         if out.shape != (7,) or not np.all(np.isfinite(out)) or np.linalg.norm(out[3:]) < 1e-12:
-            if fut is not None:
-                fut.abandon()
             return FrameResult(
-                name, False, Reason.INVALID_POSE, error=f"APR output {out.tolist()[:7]} is not a valid pose"
+                name, False, Reason.INVALID_POSE, error=f"APR output {out.tolist()[:7]} is not a valid pose", timings=tm
             )
         t, q = out[:3], out[3:] / np.linalg.norm(out[3:])
-        res = FrameResult(name, False, Reason.NO_CANDIDATE, t.tolist(), q.tolist())
+        res = FrameResult(name, False, Reason.NO_CANDIDATE, t.tolist(), q.tolist(), timings=tm)
         t1 = _now()
         j = self.retriever.query(t, q)
         tm["retrieve"] = 1e3 * (_now() - t1)
         if j < 0:
-            if fut is not None:
-                fut.abandon()  # useless now; it cannot be cancelled, so it must not hold up the next frame
             return res  # early exit: nothing to verify against
         res.db_index, res.db_name = j, self.db.names[j]
-        if fut is not None:
-            db_desc = self._db_descriptors(j, tm)
-            _kp, q_desc = fut.result()  # the SIFT thread decoded the same file: same pixels
-            tm.update(ftm)
-        else:
-            _kp, q_desc = self._query_features(image if features_from is None else features_from, tm)
-            db_desc = self._db_descriptors(j, tm)
+        q_desc = query_features() if callable(query_features) else query_features
+        db_desc = self._db_descriptors(j, tm)
         t2 = _now()
         res.matches = self.matcher.count(q_desc, db_desc, self.ratio, key=j)  # key: reuse the DB side
         tm["match"] = 1e3 * (_now() - t2)
-        res.keyframe = res.matches >= self.gamma
+        res.keyframe = is_keyframe(res.matches, self.gamma)
         res.reason = Reason.KEYFRAME if res.keyframe else Reason.FEW_MATCHES
         return res
 
@@ -423,8 +367,7 @@ class KeyframeSelector:
         return de
 
     def close(self):
-        if self._last_speculation is not None:
-            self._last_speculation.wait(60.0)  # bounded; the pool's exit hook waits for any other
+        self.schedule.close()
         if self._owns_db:
             self.db.close()
 

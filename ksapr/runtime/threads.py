@@ -611,3 +611,194 @@ def choose_split(
             warn(f"ksapr cache entry {path}: not written ({e.strerror or e})")
     workers, apr, _ = built[c.ort, c.schedule == "sequential"]
     return c, apr, workers
+
+
+# -- the selector's schedule: one interface, one implementation per schedule ------------------------
+
+
+@dataclass
+class FrameTicket:
+    """One frame's share of a :class:`Schedule`: its speculative query SIFT (None: not started or
+    deferred), the timings that SIFT fills, the hand-off state, and whether the result was used."""
+
+    speculation: Speculation | None = None
+    timings: dict = field(default_factory=dict)
+    state: object = None
+    used: bool = False
+
+    def query_features(self, compute):
+        """The query's ``(keypoints, descriptors)``: the speculation's result (its stage timings are
+        then in :attr:`timings`), or ``compute()`` when nothing was speculated."""
+        if self.speculation is None:
+            return compute()
+        self.used = True
+        return self.speculation.result()
+
+
+class Schedule:
+    """How the query SIFT shares the cores with the APR in a frame (fast mode; paper mode and the pose
+    file are :class:`SequentialSchedule`).  Per frame: :meth:`begin_frame` (before the APR; may start
+    the query SIFT), :meth:`apr_done` (after the inference, also when it failed), :meth:`abandon` (the
+    SIFT's result is not needed: no candidate, invalid pose, unreadable frame); :meth:`close` at the end.
+
+    ``split``: the :class:`SplitChoice` in force; ``deferred``: frames whose query SIFT ran after the
+    APR because an abandoned one still ran ("defer, never drop")."""
+
+    name = ""
+
+    def __init__(self, split: SplitChoice):
+        self.split = split
+        self.deferred = 0
+
+    def begin_frame(self, sift, src) -> FrameTicket:
+        return FrameTicket()
+
+    def apr_done(self, ticket: FrameTicket) -> None:
+        pass
+
+    def abandon(self, ticket: FrameTicket) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    @property
+    def last_speculation(self) -> Speculation | None:
+        """The most recent speculation started (introspection; None when this schedule never speculates)."""
+        return None
+
+
+class SequentialSchedule(Schedule):
+    """The query SIFT runs after retrieval, only for a frame with a candidate."""
+
+    name = "sequential"
+
+
+class OverlapSchedule(Schedule):
+    """The query SIFT starts with the APR in a :data:`POOL` thread (speculatively); deferred while an
+    abandoned one still runs."""
+
+    name = "overlap"
+
+    def __init__(self, split: SplitChoice):
+        super().__init__(split)
+        self._last: Speculation | None = None
+
+    @property
+    def last_speculation(self) -> Speculation | None:
+        return self._last
+
+    def _task(self, sift, ticket: FrameTicket):
+        return sift
+
+    def begin_frame(self, sift, src) -> FrameTicket:
+        if self._last is not None and not self._last.future.done():
+            self._last.abandon()  # never reached normally: a frame's result is awaited or abandoned
+        ticket = FrameTicket()
+        ticket.state = self._begin_state()
+        s = Speculation.start(self._task(sift, ticket), src, ticket.timings)
+        if s is None:
+            self._end_state(ticket)
+            self.deferred += 1
+            return ticket
+        ticket.speculation = self._last = s
+        return ticket
+
+    def _begin_state(self):
+        return None
+
+    def _end_state(self, ticket: FrameTicket) -> None:
+        pass
+
+    def apr_done(self, ticket: FrameTicket) -> None:
+        self._end_state(ticket)
+
+    def abandon(self, ticket: FrameTicket) -> None:
+        if ticket.speculation is not None and not ticket.used:
+            ticket.speculation.abandon()  # it cannot be cancelled; it must not hold up the next frame
+
+    def close(self) -> None:
+        if self._last is not None:
+            self._last.wait(60.0)  # bounded; the pool's exit hook waits for any other
+
+
+class HandoffSchedule(OverlapSchedule):
+    """The overlap, and the SIFT's core joins the APR's pool when SIFT is done (:class:`CoreHandoff`)."""
+
+    name = "handoff"
+
+    def __init__(self, split: SplitChoice, handoff: CoreHandoff):
+        super().__init__(split)
+        self.handoff = handoff
+
+    def _task(self, sift, ticket: FrameTicket):
+        return handoff_task(sift, self.handoff, ticket.state)
+
+    def _begin_state(self):
+        return self.handoff.begin()
+
+    def _end_state(self, ticket: FrameTicket) -> None:
+        self.handoff.end(ticket.state)
+        ticket.state = None  # ended once
+
+
+#: One entry per schedule: removing one means deleting its class and its entry here.
+SCHEDULE_TYPES: dict[str, type[Schedule]] = {
+    "sequential": SequentialSchedule,
+    "overlap": OverlapSchedule,
+    "handoff": HandoffSchedule,
+}
+
+
+def build_schedule(
+    model,
+    threads: int,
+    make_apr,
+    feature_options,
+    *,
+    fast: bool,
+    schedule: str | None = None,
+    ort_threads: int | None = None,
+    cv_threads: int | None = None,
+    auto_split: bool = True,
+    sample=None,
+) -> tuple[Schedule, object | None]:
+    """The schedule of a selector and the APR session built for it (None without ``model``).
+
+    ``schedule`` / ``ort_threads`` / ``cv_threads``: explicit choices; otherwise, fast mode with a model
+    and ``auto_split`` measures (or reads from the cache) the fastest split (:func:`choose_split`;
+    ``sample()`` gives the SIFT input to measure on).  A hand-off that cannot run here (no pool thread
+    ids, no affinity) falls back to the default overlap split and says why in ``split.note``.  The
+    schedule speculates only in fast mode with a model to overlap with."""
+    name = schedule or ("overlap" if fast else "sequential")
+    d_ort, d_cv = default_threads(name, threads)
+    ort, cv = ort_threads or d_ort, cv_threads or d_cv
+    explicit = ort_threads is not None or cv_threads is not None or schedule is not None
+    split = SplitChoice(ort, cv, name, "explicit" if explicit else "default")
+    workers: list[int] = []
+    apr = None
+    if model is not None:
+        if fast and auto_split and not explicit:
+            split, apr, workers = choose_split(model, threads, make_apr, feature_options,
+                                               sample=sample() if sample else None)  # fmt: skip
+            ort, cv = split.ort, split.cv
+        elif name == "handoff":
+            workers, apr, _ = build_pool(make_apr, ort)
+        else:  # the APR has the cores to itself only when nothing runs beside it
+            apr = make_apr(ort, name == "sequential")
+    speculate = fast and split.overlap and apr is not None
+    handoff = CoreHandoff(workers, threads) if speculate and split.schedule == "handoff" else None
+    if split.schedule == "handoff" and (handoff is None or not handoff.enabled):
+        # Two APR threads beside SIFT, unpinned, are the worst split: fall back to the default overlap.
+        handoff = None
+        if apr is not None and ort_threads is None:
+            ort, cv = default_threads("overlap", threads)
+            apr = make_apr(ort, False)
+        why = "no pool thread ids" if handoff_supported() else "needs Linux /proc, sched_setaffinity, 2+ CPUs"
+        split = SplitChoice(ort, cv, "overlap", split.source, split.candidates_ms,
+                            f"hand-off unavailable here ({why})")  # fmt: skip
+    if not speculate:
+        return SequentialSchedule(split), apr
+    if handoff is not None:
+        return SCHEDULE_TYPES["handoff"](split, handoff), apr
+    return SCHEDULE_TYPES[split.schedule](split), apr
