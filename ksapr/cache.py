@@ -283,3 +283,23 @@ def artefact(folder: Path, name: str, build: Callable[[Path], None], trusted: bo
         raise
     write_entry(rec, (digest + "\n").encode())
     return p
+
+
+@contextlib.contextmanager
+def temp_dir_beside(path: str | os.PathLike):
+    """A scratch folder for building ``path``: beside it, named ``.NAME.ksapr-tmp.PID.*`` (so a killed
+    run's is recognised and removed by the next run for the same output), removed afterwards.  In
+    the private temporary folder (:func:`temp_dir`) when ``path``'s folder does not exist."""
+    from ksapr.io import _prefix, clean_stale_temps
+
+    path = Path(os.path.abspath(path))
+    if not path.parent.is_dir():
+        with temp_dir("export") as d:
+            yield d
+        return
+    clean_stale_temps(path)
+    d = Path(tempfile.mkdtemp(prefix=_prefix(path), dir=path.parent))
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)

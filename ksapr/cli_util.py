@@ -69,7 +69,14 @@ def cli_entry(fn):
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows every option's default; keeps descriptions as written."""
+    """Shows an option's default once — not for required options, flags, options without one (None),
+    nor where the help already names it; keeps descriptions as written."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if action.required or action.default in (None, False, argparse.SUPPRESS) or "default" in h.lower():
+            return h
+        return super()._get_help_string(action)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -104,12 +111,16 @@ def add_threads(p: argparse.ArgumentParser, default: int = 2) -> None:
 
 
 def add_schedule(p: argparse.ArgumentParser) -> None:
+    from ksapr.runtime.threads import CACHE_FILE, SCHEDULES
+
     p.add_argument(
         "--schedule",
         default="auto",
-        choices=("auto", "overlap", "handoff", "sequential"),
+        choices=("auto", *SCHEDULES),
         help="fast mode: how the query SIFT shares the cores with the APR (auto: measured at start-up, "
-        "cached; handoff: SIFT's core is lent to the APR when SIFT is done; see ksapr.runtime.threads)",
+        f"cached in {CACHE_FILE} under $KSAPR_CACHE_DIR, else $XDG_CACHE_HOME/ksapr, else ~/.cache/ksapr; "
+        "delete that file to measure again; handoff: SIFT's core is lent to the APR when SIFT is done; "
+        "see ksapr.runtime.threads)",
     )
 
 

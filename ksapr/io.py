@@ -19,8 +19,8 @@ import os
 import shutil
 import stat
 import tempfile
-import zipfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from ksapr.errors import InputError, KsaprError, OutputPathError
@@ -114,7 +114,8 @@ def _umask() -> int:
 UMASK = _umask()
 
 
-def _apply_umask(p: Path, is_dir: bool) -> None:
+def apply_umask(p: Path, is_dir: bool) -> None:
+    """Give a file (or folder) ksapr wrote the mode the umask allows (as ``open`` would have)."""
     os.chmod(p, (0o777 if is_dir else 0o666) & ~UMASK)
 
 
@@ -183,7 +184,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
     tmp = Path(tmp)
     try:
         yield tmp
-        _apply_umask(tmp, False)
+        apply_umask(tmp, False)
         _refuse_non_regular(path)
         os.replace(tmp, path)
     except BaseException:
@@ -201,26 +202,6 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
-
-
-@contextlib.contextmanager
-def temp_dir_beside(path: str | os.PathLike):
-    """A scratch folder for building ``path``: beside it, named ``.NAME.ksapr-tmp.PID.*`` (so a killed
-    run's is recognised and removed by the next run for the same output), removed afterwards.  In
-    the private temporary folder (:func:`ksapr.cache.temp_dir`) when ``path``'s folder does not exist."""
-    path = Path(os.path.abspath(path))
-    if not path.parent.is_dir():
-        from ksapr.cache import temp_dir
-
-        with temp_dir("export") as d:
-            yield d
-        return
-    clean_stale_temps(path)
-    d = Path(tempfile.mkdtemp(prefix=_prefix(path), dir=path.parent))
-    try:
-        yield d
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -274,7 +255,7 @@ def atomic_dir(path: str | os.PathLike):
         yield tmp
         for p in [tmp, *tmp.rglob("*")]:
             if not p.is_symlink():
-                _apply_umask(p, p.is_dir())
+                apply_umask(p, p.is_dir())
         if path.exists():
             if _exchange(tmp, path):  # tmp now holds the previous output
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -322,104 +303,63 @@ def _json_of(path: Path):
         return None
 
 
-def _is_ksdb(p: Path) -> bool:
-    return _head(p, 8)[4:8] == b"KSDB"
-
-
-def _is_onnx_of_ksapr(p: Path) -> bool:
-    if _head(p, 8)[4:8] == b"ORTM":  # ORT-format variant
-        return True
-    if p.stat().st_size > 2**31:  # beyond protobuf's limit: not a model ksapr wrote
-        return False
-    try:
-        import onnx
-
-        m = onnx.load(str(p), load_external_data=False)
-    except Exception:
-        return False
-    return any(e.key.startswith("ksapr.") for e in m.metadata_props)
-
-
-def _is_results_jsonl(p: Path) -> bool:
-    first = _head(p, 1 << 16).split(b"\n", 1)[0]
-    if not first.strip():
-        return p.stat().st_size == 0
-    try:
-        d = json.loads(first)
-    except ValueError:
-        return False
-    return isinstance(d, dict) and {"name", "reason", "keyframe"} <= set(d)
-
-
-def _is_posefile(p: Path) -> bool:
-    from ksapr.posefile import read_poses
-
-    try:
-        read_poses(p)
-    except KsaprError:
-        return False
-    return True
-
-
-#: The first line of every ``ksapr-run --kept`` file: how a later run knows the file is its own.
-KEPT_HEADER = "ksapr-run --kept: the keyframes' predicted poses (image_name x y z qw qx qy qz)"
-
-
-def _is_kept_posefile(p: Path) -> bool:
-    first = _head(p, 4096).split(b"\n", 1)[0].lstrip(b"\xef\xbb\xbf").strip()
-    return first == f"# {KEPT_HEADER}".encode() and _is_posefile(p)
-
-
-def _is_bundle_zip(p: Path) -> bool:
-    try:
-        with zipfile.ZipFile(p) as z:
-            return any(
-                n.startswith("Assets/StreamingAssets/KSAPR/") and n.endswith("/manifest.json") for n in z.namelist()
-            )
-    except (zipfile.BadZipFile, OSError):
-        return False
-
-
 def files_under(d: Path) -> set[str]:
     """Every non-folder entry below ``d``, as posix paths relative to it."""
     return {q.relative_to(d).as_posix() for q in d.rglob("*") if not q.is_dir()}
 
 
-def _is_bundle_dir(d: Path) -> bool:
-    found = list(d.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
-    if len(found) != 1:
-        return False
-    man = _json_of(found[0])
-    try:
-        listed = set(man["files"]) | {found[0].relative_to(d).as_posix()}
-    except (KeyError, TypeError):
-        return False
-    return "ksapr_version" in man and files_under(d) <= listed
+def head_bytes(path: Path, n: int) -> bytes:
+    """The first ``n`` bytes of a regular file, for a recogniser (never opens a FIFO blocking)."""
+    return _head(path, n)
 
 
-def _is_bench_dir(d: Path) -> bool:
-    return all(
-        n in ("bench.json", "bench.md") or (n.startswith("sweep_") and n.endswith(".png")) for n in files_under(d)
-    )
+def json_or_none(path: Path):
+    """A regular file's JSON, bounded, for a recogniser (None if it is not one)."""
+    return _json_of(path)
 
 
-def _is_demo_dir(d: Path) -> bool:
-    s = _json_of(d / "summary.json")
-    return isinstance(s, dict) and "apr_training" in s
+@dataclass(frozen=True)
+class OutputKind:
+    """What a previous output of a kind looks like: ``recognise(path)`` is True for one (a folder when
+    ``is_dir``); ``description`` completes "exists and is not …"."""
+
+    is_dir: bool
+    recognise: Callable[[Path], bool]
+    description: str
 
 
-#: kind → (is a folder, recogniser of a previous output of that kind, description)
-OUTPUT_KINDS: dict[str, tuple[bool, Callable[[Path], bool], str]] = {
-    "ksdb": (False, _is_ksdb, "a .ksdb database"),
-    "onnx": (False, _is_onnx_of_ksapr, "a model exported by ksapr"),
-    "jsonl": (False, _is_results_jsonl, "ksapr-run results (JSON lines)"),
-    "posefile": (False, _is_posefile, "a pose file"),
-    "kept": (False, _is_kept_posefile, "a pose file written by ksapr-run --kept"),
-    "zip": (False, _is_bundle_zip, "a zipped ksapr Unity bundle"),
-    "bundle": (True, _is_bundle_dir, "a ksapr Unity bundle (whose manifest lists every file in it)"),
-    "bench": (True, _is_bench_dir, "a ksapr-bench report folder"),
-    "demo": (True, _is_demo_dir, "a ksapr-demo output folder"),
+#: kind → recogniser, registered by the module that writes that output (:func:`register_output_kind`).
+OUTPUT_KINDS: dict[str, OutputKind] = {}
+#: kind → the module that registers it, imported when the kind is first asked for (a name, not an
+#: import: the base layer knows no subsystem).
+OUTPUT_WRITERS = {
+    "ksdb": "ksapr.export.ksdb_writer",
+    "onnx": "ksapr.export.onnx_export",
+    "jsonl": "ksapr.runtime.cli",
+    "posefile": "ksapr.posefile",
+    "kept": "ksapr.posefile",
+    "zip": "ksapr.unity_bridge.bundle",
+    "bundle": "ksapr.unity_bridge.bundle",
+    "bench": "ksapr.device_bench.cli",
+    "demo": "ksapr.demo.run",
 }
+
+
+def register_output_kind(kind: str, is_dir: bool, recognise: Callable[[Path], bool], description: str) -> None:
+    """Declare how :func:`check_output` recognises a previous output of ``kind`` (by its writer)."""
+    OUTPUT_KINDS[kind] = OutputKind(is_dir, recognise, description)
+
+
+def output_kind(kind: str) -> OutputKind:
+    """The registered :class:`OutputKind` (its writer module imported first if needed)."""
+    if kind not in OUTPUT_KINDS and kind in OUTPUT_WRITERS:
+        import importlib
+
+        importlib.import_module(OUTPUT_WRITERS[kind])
+    try:
+        return OUTPUT_KINDS[kind]
+    except KeyError:
+        raise KeyError(f"no recogniser registered for output kind {kind!r}") from None
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -436,7 +376,8 @@ def check_output(path: str | os.PathLike | None, kind: str, inputs=(), flag: str
     kinds); it may not be, contain or lie inside one of ``inputs``; its folder must be writable."""
     if path is None:
         return None
-    is_dir, recognise, desc = OUTPUT_KINDS[kind]
+    k = output_kind(kind)
+    is_dir, recognise, desc = k.is_dir, k.recognise, k.description
     if not is_dir and str(path).endswith(("/", os.sep)):  # Path() would drop the slash and write a file "x"
         raise OutputPathError(
             f"{flag} {path}: ends with a slash (a folder), but this output is a file; give a file name"

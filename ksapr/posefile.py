@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ksapr.errors import JoinError, PoseFileError
-from ksapr.io import atomic_write_text, read_text_bounded
+from ksapr.errors import JoinError, KsaprError, PoseFileError
+from ksapr.io import atomic_write_text, head_bytes, read_text_bounded, register_output_kind
 from ksapr.pose import MAX_ABS_POSITION, ZERO_NORM
 
 
@@ -147,3 +147,24 @@ def join_by_name(pred: PoseSet, gt: PoseSet, allow_missing: bool = False) -> Joi
         missing_in_gt,
         missing_in_pred,
     )
+
+
+def _is_posefile(p: Path) -> bool:
+    try:
+        read_poses(p)
+    except KsaprError:
+        return False
+    return True
+
+
+#: The first line of every ``ksapr-run --kept`` file: how a later run knows the file is its own.
+KEPT_HEADER = "ksapr-run --kept: the keyframes' predicted poses (image_name x y z qw qx qy qz)"
+
+
+def _is_kept_posefile(p: Path) -> bool:
+    first = head_bytes(p, 4096).split(b"\n", 1)[0].lstrip(b"\xef\xbb\xbf").strip()
+    return first == f"# {KEPT_HEADER}".encode() and _is_posefile(p)
+
+
+register_output_kind("posefile", False, _is_posefile, "a pose file")
+register_output_kind("kept", False, _is_kept_posefile, "a pose file written by ksapr-run --kept")

@@ -47,9 +47,9 @@ def _parsers():
     from ksapr.demo.run import parser as demo
     from ksapr.device_bench.cli import parser as bench
     from ksapr.export.cli import parser as export
-    from ksapr.runtime.cli import _eval_parser, _run_parser
+    from ksapr.runtime.cli import eval_parser, run_parser
 
-    out = {"ksapr-eval": _eval_parser(), "ksapr-run": _run_parser(), "ksapr-bench": bench(), "ksapr-demo": demo()}
+    out = {"ksapr-eval": eval_parser(), "ksapr-run": run_parser(), "ksapr-bench": bench(), "ksapr-demo": demo()}
     ex = export()
     out["ksapr-export"] = ex
     for a in ex._actions:
@@ -70,6 +70,32 @@ def test_every_option_of_every_cli_has_help_and_shows_defaults():
             if not a.help or a.help == argparse.SUPPRESS:
                 missing.append(f"{prog} {'/'.join(a.option_strings) or a.dest}")
     assert not missing, missing
+
+
+def test_help_shows_each_default_once_and_no_none():
+    """No "(default: None)" (required options, options without a default) and never two defaults."""
+    import contextlib
+    import io
+
+    bad = []
+    for p in _parsers().values():
+        parsers = [p] + [sp for a in p._actions if isinstance(a, argparse._SubParsersAction)
+                         for sp in a.choices.values()]  # fmt: skip
+        for q in parsers:
+            buf = io.StringIO()
+            with contextlib.redirect_stdout(buf):
+                q.print_help()
+            text = " ".join(buf.getvalue().split())
+            for a in q._actions:
+                if not a.option_strings or a.help in (None, argparse.SUPPRESS):
+                    continue
+                h = " ".join(q._get_formatter()._expand_help(a).split())
+                if "(default: None)" in h or h.lower().count("default") > max(
+                    1, (a.help or "").lower().count("default")
+                ):
+                    bad.append(f"{q.prog} {a.option_strings[0]}: {h}")
+            assert "(default: None)" not in text, q.prog
+    assert not bad, bad
 
 
 def test_consistent_flags_across_clis():

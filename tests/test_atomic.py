@@ -131,7 +131,7 @@ def test_bundle_writer(scene, tmp_path, monkeypatch):
     assert_untouched(tmp_path, before)
     monkeypatch.setattr(bundle_mod, "render_script", real)
     fail_fsync(monkeypatch)  # the zip is written by an atomic writer too
-    monkeypatch.setattr(kio, "_apply_umask", lambda p, d: (_ for _ in ()).throw(Boom()) if p.suffix == ".zip" else None)
+    monkeypatch.setattr(kio, "apply_umask", lambda p, d: (_ for _ in ()).throw(Boom()) if p.suffix == ".zip" else None)
     with pytest.raises(Boom):
         bundle_mod.build_bundle(str(model), str(db), str(tmp_path / "b"), zip_=True, warn=lambda s: None)
     assert snapshot(tmp_path)["b.zip"] == before["b.zip"]

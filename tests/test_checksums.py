@@ -52,13 +52,13 @@ def flipped(src, region: str, dst):
     """A copy of ``src`` with one byte flipped inside ``region`` (for per-image blobs: in image 1)."""
     data = bytearray(src.read_bytes())
     with open_database(src) as db:
-        start, count = db._fields[region]
+        start, count = db.fields[region]
         item = np.dtype(dict(DATABASE_FIELDS)[region]).itemsize
         if region == "image_data":
-            o = db._vec("image_offsets")
+            o = db.vector("image_offsets")
             pos = start + (int(o[1]) + int(o[2])) // 2
         elif region in ("keypoint_data", "descriptor_data"):
-            fo = db._vec("feature_offsets")
+            fo = db.vector("feature_offsets")
             per = 2 * 4 if region == "keypoint_data" else 128
             pos = start + (int(fo[1]) + int(fo[2])) // 2 * per
         else:

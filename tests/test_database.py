@@ -142,8 +142,8 @@ def test_corruption_detected_lazily_and_at_open(packed, tmp_path):
     out, _ = packed
     data = bytearray(out.read_bytes())
     with open_database(out) as db:
-        start = db._fields["image_data"][0]
-        a = start + int(db._vec("image_offsets")[3]) + 10
+        start = db.fields["image_data"][0]
+        a = start + int(db.vector("image_offsets")[3]) + 10
     bad = tmp_path / "img.ksdb"
     d2 = bytearray(data)
     d2[a] ^= 0xFF
@@ -312,7 +312,9 @@ def test_flatc_decodes_a_packed_file(packed, tmp_path):
     with open_database(out) as db:
         assert d["header"]["n_images"] == db.n and d["header"]["scene"] == "chess"
         assert np.allclose(np.array(d["positions"]).reshape(-1, 3), db.positions, atol=1e-5)  # flatc prints 6 digits
-        assert zlib.crc32(bytes(d["image_data"][: int(db._vec("image_offsets")[1])])) == int(db._vec("image_crc32")[0])
+        assert zlib.crc32(bytes(d["image_data"][: int(db.vector("image_offsets")[1])])) == int(
+            db.vector("image_crc32")[0]
+        )
 
 
 def test_fuzz_small(packed):
@@ -327,7 +329,7 @@ def test_fuzz_small(packed):
     with open_database(out) as db:
         covered = np.zeros(db.file_bytes, bool)
         covered[:8] = True  # root offset, identifier
-        for name, f in db._fields.items():
+        for name, f in db.fields.items():
             if isinstance(f, tuple):
                 start, count = f
                 item = np.dtype(dict(DATABASE_FIELDS)[name]).itemsize

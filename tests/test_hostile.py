@@ -521,8 +521,8 @@ def test_db_options_refused_before_packing(env, tmp_path, capsys, monkeypatch, n
 
     out = tmp_path / "o.ksdb"
     packed = []
-    real = dbpack._process
-    monkeypatch.setattr(dbpack, "_process", lambda job: packed.append(job) or real(job))
+    real = dbpack.pack_image
+    monkeypatch.setattr(dbpack, "pack_image", lambda job: packed.append(job) or real(job))
     argv = ["db", env["root"], "--out", out, "--quiet", *DB_BAD_OPTIONS[name]]
     call(export_main, argv, capsys, "options", f"db_{name}")
     record("options", f"db_{name}_before_work", not out.exists() and not packed, f"{len(packed)} images packed first")

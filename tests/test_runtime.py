@@ -135,12 +135,12 @@ def test_gemm_prepared_sides_and_sessions_stay_exact():
         for rnd in range(3):
             for k, t in enumerate(trains):
                 assert np.array_equal(g.mask(a, t, 0.8, key=k), bf.mask(a, t, 0.8)), (rnd, k)
-        live = sum(s.session is not None for s in g._prepared.values())
-        assert len(g._prepared) == prepared and live == (1 if prepared == 3 else 0)
+        live = sum(g.prepared().values())
+        assert len(g.prepared()) == prepared and live == (1 if prepared == 3 else 0)
     g2 = GemmMatcher(1, "ort")
     for _ in range(3):
         g2.mask(a, trains[0], 0.8, key="x")
-    assert g2._prepared["x"].session is not None
+    assert g2.prepared()["x"]
     assert np.array_equal(g2.mask(a, trains[1], 0.8, key="x"), bf.mask(a, trains[1], 0.8))  # other shape
 
 
@@ -173,7 +173,7 @@ def test_fused_kernel_exact_on_edges():
 def test_gemm_falls_back_to_onnxruntime_without_the_kernel(monkeypatch):
     import ksapr.runtime.matching as matching
 
-    monkeypatch.setattr(matching, "_nearest2", None)
+    monkeypatch.setattr(matching, "FUSED_KERNEL", None)
     assert "not built" in matching.fused_kernel_status()
     g = GemmMatcher(1)
     assert g.backend == "ort"

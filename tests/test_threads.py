@@ -54,9 +54,9 @@ def test_abandoned_speculation_runs_at_the_lowest_priority_then_retires():
     pool = SpeculationPool()
     go = threading.Event()
     s = pool.submit(lambda: go.wait(10) and 7)
-    assert _nice(s._tid) == _nice(threading.get_native_id())
+    assert _nice(s.tid) == _nice(threading.get_native_id())
     s.abandon()
-    assert _nice(s._tid) == 19  # it finishes alone, on CPU the next frame leaves idle
+    assert _nice(s.tid) == 19  # it finishes alone, on CPU the next frame leaves idle
     go.set()
     assert s.result() == 7
     s.thread.join(10)
@@ -74,7 +74,7 @@ def test_pool_reuses_idle_threads_and_never_waits_for_a_busy_one():
     go = threading.Event()
     busy = pool.submit(go.wait, 10)
     other = pool.submit(threading.get_native_id)
-    assert other.result() != busy._tid and pool.threads_started == 2  # a new thread, not a queue
+    assert other.result() != busy.tid and pool.threads_started == 2  # a new thread, not a queue
     go.set()
     busy.result()
     pool.close()
@@ -246,11 +246,11 @@ def test_no_candidate_speculation_does_not_hold_up_the_next_frame(scene, tmp_pat
     )
     go = threading.Event()
     with KeyframeSelector(opts) as s:
-        real = s._query_features
-        s._query_features = lambda src, tm: (go.wait(30), real(src, tm))[1]  # a SIFT that outlasts the frame
+        real = s.query_features
+        s.query_features = lambda src, tm: (go.wait(30), real(src, tm))[1]  # a SIFT that outlasts the frame
         r1 = s.process_file(root / test.names[0], test.names[0])
         first = s.schedule.last_speculation
-        assert first.thread.is_alive() and first._worker.abandoned
+        assert first.thread.is_alive() and first.abandoned
         r2 = s.process_file(root / test.names[1], test.names[1])  # not held up by the running SIFT
         assert r1.reason == r2.reason == "no_candidate" and s.deferred >= 1
         assert s.schedule.last_speculation is first  # no new speculation beside the abandoned one
@@ -359,9 +359,9 @@ def test_the_chosen_split_is_the_fastest_measured(scene, tmp_path, monkeypatch):
             return cost[(ort, cv, sched)]
 
         monkeypatch.setattr(thr, "run_schedule", fake)
-        c, _apr, _ = thr.choose_split(
+        c = thr.choose_split(
             model, 2, lambda n, spin: OnnxApr(model, n, spin), FeatureOptions(), use_cache=False
-        )
+        ).choice
         assert (c.ort, c.cv, c.schedule) == winner and c.source == "measured"
         assert min(c.candidates_ms, key=c.candidates_ms.get) == f"ort{winner[0]}_cv{winner[1]}_{winner[2]}"
         assert set(seen) == set(cands)  # every candidate measured
@@ -421,7 +421,7 @@ def test_the_sift_threads_affinity_is_restored_after_the_handoff():
         time.sleep(0.05)  # the worker is back in the pool
         after = pool.submit(lambda: (threading.get_native_id(), os.sched_getaffinity(0))).result()
         assert during == h.sift_cpu  # on SIFT's core while it ran …
-        assert after == (s._tid, h.allowed)  # … the same thread, every allowed CPU again
+        assert after == (s.tid, h.allowed)  # … the same thread, every allowed CPU again
         pool.shutdown(5)
     finally:
         stop.set()
@@ -445,8 +445,8 @@ atexit.register(check)
 from ksapr.runtime import KeyframeSelector, SelectorOptions
 s = KeyframeSelector(SelectorOptions({str(d / "s.ksdb")!r}, model={str(model)!r}, predictions={str(tmp_path / "far.txt")!r},
                                      mode="fast", ort_threads=1, cv_threads=1))
-real = s._query_features
-s._query_features = lambda src, tm: (time.sleep(1.0), real(src, tm))[1]
+real = s.query_features
+s.query_features = lambda src, tm: (time.sleep(1.0), real(src, tm))[1]
 r = s.process_file({str(root / test.names[0])!r}, {test.names[0]!r})
 print(r.reason, flush=True)
 """

@@ -176,7 +176,7 @@ def test_app_runs_against_the_opencv_for_unity_3_0_4_layout(synth_bundle):
 def _run_cs(tmp_path, main: Path, args, defines=()):
     from ksapr.unity_bridge import simulate as sim
 
-    tools = sim._tools()
+    tools = sim.simulation_tools()
     libdir = sim.build_shim(tools)
     srcs = [main, SIM / "OpenCVForUnityShim.cs", SIM / "UnitySim.cs"] + [
         TEMPLATES / n for n in ("KsAprDatabase.cs", "KsAprRetrieval.cs", "KsAprPipeline.cs")

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ksapr.cli_util import accuracy_table, add_json, add_quiet, cli_entry, dumps, make_parser
-from ksapr.io import atomic_write_text
+from ksapr.io import atomic_write_text, json_or_none, register_output_kind
 from ksapr.params import is_keyframe
 
 SCENE = "ksapr-room"
@@ -367,3 +367,11 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _is_demo_dir(d: Path) -> bool:
+    s = json_or_none(d / "summary.json")
+    return isinstance(s, dict) and "apr_training" in s
+
+
+register_output_kind("demo", True, _is_demo_dir, "a ksapr-demo output folder")

@@ -20,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ksapr import __version__
+from ksapr.environment import cpu_model, gemm_peak_gflops
 from ksapr.errors import KsaprError
 from ksapr.imageio import read_image
 from ksapr.posefile import PoseSet, read_poses
@@ -30,7 +31,6 @@ from ksapr.runtime.matching import BFMatcher, GemmMatcher, fused_kernel_status
 from ksapr.runtime.retrieval import PoseRetriever
 from ksapr.runtime.selector import STAGES, FrameResult, KeyframeSelector, SelectorOptions
 from ksapr.runtime.summary import stats, timing_stats
-from ksapr.runtime.threads import cpu_model
 from ksapr.timing import interleaved_ms
 
 #: The paper's figures (ms).  PC: SIFT 8–10, match 1–2, retrieval 1–2 (1 220 images).  iPhone 14 Pro
@@ -105,15 +105,6 @@ class BenchReport:
 
     def to_dict(self) -> dict:
         return {k: v for k, v in asdict(self).items() if v is not None or k == "decisions_agree"}
-
-
-def gemm_peak_gflops(threads: int, n: int = 1024, repeat: int = 7) -> float:
-    """float32 GEMM throughput of numpy's BLAS on this CPU (best of ``repeat``)."""
-    a = np.random.default_rng(0).random((n, n), dtype=np.float32)
-    b = a.T.copy()
-    a @ b
-    best = min(_time(lambda: a @ b) for _ in range(repeat))
-    return 2.0 * n**3 / best / 1e9
 
 
 def _time(fn) -> float:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from ksapr.cli_util import add_json, add_quiet, add_schedule, add_threads, cli_entry, dumps, make_parser, schedule_arg
-from ksapr.io import check_output
+from ksapr.io import check_output, files_under, register_output_kind
 
 
 def parser():
@@ -69,3 +70,12 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _is_bench_dir(d: Path) -> bool:
+    return all(
+        n in ("bench.json", "bench.md") or (n.startswith("sweep_") and n.endswith(".png")) for n in files_under(d)
+    )
+
+
+register_output_kind("bench", True, _is_bench_dir, "a ksapr-bench report folder")

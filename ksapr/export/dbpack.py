@@ -136,7 +136,7 @@ def encode_image(gray: np.ndarray, encoding: str, quality: int) -> bytes:
 _EXTRACTOR = None
 
 
-def _process(job):
+def pack_image(job):
     """Worker: one image file → (encoded bytes, keypoints, descriptors) (features None if not wanted)."""
     global _EXTRACTOR
     path, opts, want_features = job
@@ -185,7 +185,7 @@ def _worker_loop(conn) -> None:
             return
         i, job = msg
         try:
-            out = (i, True, _process(job))
+            out = (i, True, pack_image(job))
         except Exception as e:  # delivered to the parent, which raises it
             out = (i, False, e)
         try:
@@ -206,7 +206,7 @@ def _signal_name(code: int | None) -> str:
 
 
 def map_workers(jobs: list, workers: int, on_done=lambda: None, what=lambda job: str(job[0])) -> list:
-    """``[_process(job) for job in jobs]`` in ``workers`` processes, results in order.  A worker that
+    """``[pack_image(job) for job in jobs]`` in ``workers`` processes, results in order.  A worker that
     dies (killed, crashed) fails the packing at once with one line naming the image it held and the
     signal; the other workers are stopped.  An exception raised in a worker is raised here."""
     import multiprocessing as mp
@@ -301,7 +301,7 @@ def pack_dataset(ds: Dataset, out: str | os.PathLike, opts: PackOptions) -> Pack
             results = map_workers(jobs, opts.workers, bar.update)
         else:
             for j in jobs:
-                results.append(_process(j))
+                results.append(pack_image(j))
                 bar.update()
     finally:
         bar.close()

@@ -6,12 +6,13 @@ import os
 import zlib
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from pathlib import Path
 
 import flatbuffers
 import numpy as np
 
 from ksapr import __version__
-from ksapr.io import atomic_write_bytes
+from ksapr.io import atomic_write_bytes, head_bytes, register_output_kind
 from ksapr.params import DEFAULT_PARAMS
 from ksapr.schema import FILE_IDENTIFIER, FORMAT_VERSION
 from ksapr.schema.fb import Database as FDb
@@ -179,3 +180,10 @@ def write_database(path: str | os.PathLike, content: DatabaseContent) -> int:
     data = build_database(content)
     atomic_write_bytes(path, data)
     return len(data)
+
+
+def _is_ksdb(p: Path) -> bool:
+    return head_bytes(p, 8)[4:8] == b"KSDB"
+
+
+register_output_kind("ksdb", False, _is_ksdb, "a .ksdb database")

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ksapr import __version__
+from ksapr.cache import temp_dir_beside
 from ksapr.errors import ModelExportError
 from ksapr.export.archs import ARCHS, ArchSpec, register_arch  # noqa: F401  (re-exported)
 from ksapr.export.canonical import CanonicalModel, build_canonical
@@ -30,7 +31,7 @@ from ksapr.export.report import ExportReport, VariantRow
 from ksapr.export.unity_lint import lint_model
 from ksapr.export.variants import quantize_int8, to_fp16, to_ort_format, variant_row
 from ksapr.export.verify import check_parity, image_files, read_images, session, synthetic_images  # noqa: F401
-from ksapr.io import check_output, temp_dir_beside
+from ksapr.io import check_output, head_bytes, register_output_kind
 from ksapr.runtime.apr import META_PREFIX
 from ksapr.timing import interleaved_ms
 
@@ -166,3 +167,20 @@ def export_model(o: ExportOptions, progress=print) -> ExportReport:
         for src, dst in files.items():  # everything verified: move into place (atomic per file)
             os.replace(src, dst)
     return ExportReport(o.arch, o.layout, size, rows, ms["torch"], lint.to_dict(), meta, usability)
+
+
+def _is_onnx_of_ksapr(p: Path) -> bool:
+    if head_bytes(p, 8)[4:8] == b"ORTM":  # ORT-format variant
+        return True
+    if p.stat().st_size > 2**31:  # beyond protobuf's limit: not a model ksapr wrote
+        return False
+    try:
+        import onnx
+
+        m = onnx.load(str(p), load_external_data=False)
+    except Exception:
+        return False
+    return any(e.key.startswith("ksapr.") for e in m.metadata_props)
+
+
+register_output_kind("onnx", False, _is_onnx_of_ksapr, "a model exported by ksapr")

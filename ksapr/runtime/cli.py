@@ -24,12 +24,12 @@ from ksapr.cli_util import (
 )
 from ksapr.datasets import outside_root
 from ksapr.errors import KsaprError, OutputPathError
-from ksapr.io import KEPT_HEADER, check_output, read_text_bounded
-from ksapr.posefile import PoseSet, read_poses, write_poses
+from ksapr.io import check_output, head_bytes, read_text_bounded, register_output_kind
+from ksapr.posefile import KEPT_HEADER, PoseSet, read_poses, write_poses
 from ksapr.runtime.evaluate import evaluate
 
 
-def _eval_parser() -> argparse.ArgumentParser:
+def eval_parser() -> argparse.ArgumentParser:
     p = make_parser(
         "ksapr-eval",
         "Score APR predictions as the KS-APR paper does; with --train/--dth also the "
@@ -56,7 +56,7 @@ def _eval_parser() -> argparse.ArgumentParser:
 
 @cli_entry
 def eval_main(argv=None) -> int:
-    args = _eval_parser().parse_args(argv)
+    args = eval_parser().parse_args(argv)
     if args.example:
         from ksapr.runtime.example import make_example
 
@@ -96,7 +96,7 @@ def eval_main(argv=None) -> int:
 # ksapr-run
 
 
-def _run_parser() -> argparse.ArgumentParser:
+def run_parser() -> argparse.ArgumentParser:
     from ksapr.datasets import SPLITS
     from ksapr.runtime.retrieval import QUAT_DISTANCES
     from ksapr.runtime.selector import MODES
@@ -195,7 +195,7 @@ def run_main(argv=None) -> int:
     from ksapr.runtime.selector import FrameResult, KeyframeSelector, Reason, SelectorOptions
     from ksapr.runtime.summary import summarize
 
-    a = _run_parser().parse_args(argv)
+    a = run_parser().parse_args(argv)
     inputs = (a.db, a.model, a.pred, a.gt, a.list)
     check_output(a.out, "jsonl", inputs, "--out")  # before any work: never clobber what is not ours
     check_output(a.kept, "kept", (*inputs, a.out), "--kept")
@@ -301,3 +301,17 @@ def _print_run_summary(s: dict) -> None:
         + ", ".join(f"{k} {v['median']:.1f}/{v['p90']:.1f}" for k, v in s["timings_ms"].items())
         + "  (median/p90)"
     )
+
+
+def _is_results_jsonl(p: Path) -> bool:
+    first = head_bytes(p, 1 << 16).split(b"\n", 1)[0]
+    if not first.strip():
+        return p.stat().st_size == 0
+    try:
+        d = json.loads(first)
+    except ValueError:
+        return False
+    return isinstance(d, dict) and {"name", "reason", "keyframe"} <= set(d)
+
+
+register_output_kind("jsonl", False, _is_results_jsonl, "ksapr-run results (JSON lines)")

@@ -264,6 +264,16 @@ class Database:
             if h["max_features"] != fo.max_features:
                 raise _fail("header max_features disagrees with feature_params_json", self.path)
 
+    @property
+    def fields(self) -> dict:
+        """Introspection of the file's layout: field name → ``(byte offset, element count)`` of its vector,
+        None for an absent one (names and types: :data:`ksapr.schema.layout.DATABASE_FIELDS`)."""
+        return dict(self._fields)
+
+    def vector(self, name: str) -> np.ndarray:
+        """The raw little-endian vector of field ``name`` as stored (read-only, no checksum check)."""
+        return self._vec(name)
+
     def _vec(self, name: str) -> np.ndarray:
         self._check_unchanged()  # every read of the file's arrays passes here
         spec = dict(DATABASE_FIELDS)[name]

@@ -31,10 +31,12 @@ import numpy as np
 
 from ksapr.errors import KsaprError
 
+#: The compiled fused kernel (``_nearest2.c``), None when ksapr was built without a C compiler (the
+#: onnxruntime backend stands in).  Setting it to None makes a process behave as such a build.
 try:
-    from ksapr.runtime import _nearest2
-except ImportError:  # built without a C compiler: the onnxruntime backend stands in
-    _nearest2 = None
+    from ksapr.runtime import _nearest2 as FUSED_KERNEL
+except ImportError:
+    FUSED_KERNEL = None
 
 BACKENDS = ("auto", "fused", "ort", "numpy")
 #: Database descriptors per step of the fused kernel (16 · VECS in _nearest2.c): the packing pads to it.
@@ -43,9 +45,9 @@ _FUSED_COLS = 32
 
 def fused_kernel_status() -> str:
     """'available', or why the fused kernel cannot run here."""
-    if _nearest2 is None:
+    if FUSED_KERNEL is None:
         return "not built (no C compiler at install time)"
-    return "available" if _nearest2.available() else "this CPU has no AVX-512 VNNI"
+    return "available" if FUSED_KERNEL.available() else "this CPU has no AVX-512 VNNI"
 
 
 def _empty(query, train) -> bool:
@@ -183,6 +185,12 @@ class GemmMatcher:
         self._prepared: OrderedDict = OrderedDict()  # key → _TrainSide, least recently used first
         self._live: OrderedDict = OrderedDict()  # keys whose _TrainSide holds a session
 
+    def prepared(self) -> dict:
+        """Introspection: the keys of the prepared train sides, least recently used first, each mapped
+        to whether it holds a packed-constant session."""
+        with self._lock:
+            return {k: side.session is not None for k, side in self._prepared.items()}
+
     def _new_session(self, side: _TrainSide | None = None):
         import onnxruntime as ort
 
@@ -263,7 +271,7 @@ class GemmMatcher:
     def _fused(a: np.ndarray, side: _TrainSide) -> tuple[np.ndarray, np.ndarray]:
         blocks, norms, nblocks = side.packed
         d1, d2 = np.empty(len(a), np.int32), np.empty(len(a), np.int32)
-        _nearest2.nearest2(a, blocks, norms, d1, d2, len(a), nblocks)
+        FUSED_KERNEL.nearest2(a, blocks, norms, d1, d2, len(a), nblocks)
         return d1, d2
 
     def mask(self, query: np.ndarray, train: np.ndarray, ratio: float, key=None) -> np.ndarray:

@@ -243,8 +243,10 @@ class KeyframeSelector:
             return None
 
     # -- per frame --------------------------------------------------------------------------------
-    def _query_features(self, src, tm: dict) -> tuple[np.ndarray, np.ndarray]:
-        """``src``: the frame (BGR array) or its file, decoded here at full resolution."""
+    def query_features(self, src, tm: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The query's SIFT ``(keypoints, descriptors)``, as the frame path computes it (timed into ``tm`` as
+        ``feature_preprocess`` and ``query_features``); the schedule runs it, speculatively or after the
+        APR.  ``src``: the frame (BGR or gray array) or its file, decoded here at full resolution."""
         t0 = _now()
         bgr = src if isinstance(src, np.ndarray) else read_image(src)  # bounded, header-checked
         gray = preprocess(bgr, self.feature_options)
@@ -264,7 +266,7 @@ class KeyframeSelector:
         name = name if name is not None else Path(path).name
         t0 = _now()
         from_file = str(path) if self.apr.model is not None else None  # SIFT decodes the file itself
-        ticket = self.schedule.begin_frame(self._query_features, from_file) if from_file else None
+        ticket = self.schedule.begin_frame(self.query_features, from_file) if from_file else None
         try:
             img = self.apr.read(path)
             err = None
@@ -301,14 +303,14 @@ class KeyframeSelector:
                 r = FrameResult(name, False, Reason.BAD_IMAGE, error=f"expected a uint8 image, got {desc}")
             else:
                 if ticket is None:
-                    ticket = self.schedule.begin_frame(self._query_features, src)
+                    ticket = self.schedule.begin_frame(self.query_features, src)
                 try:
                     pose = self.apr.predict_frame(image, name, tm)
                 finally:
                     self.schedule.apr_done(ticket)
 
                 def query():
-                    kp_de = ticket.query_features(lambda: self._query_features(src, tm))
+                    kp_de = ticket.query_features(lambda: self.query_features(src, tm))
                     tm.update(ticket.timings)  # the SIFT thread's stages, if it ran there
                     return kp_de[1]
 

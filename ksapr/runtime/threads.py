@@ -39,7 +39,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import queue
 import re
 import threading
@@ -49,6 +48,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ksapr.environment import cpu_model, cpus_allowed
 
 CACHE_VERSION = 2
 #: How the query SIFT and the APR share the cores in ``fast`` mode (see the module docstring).
@@ -347,8 +348,14 @@ class Speculation:
         return self._worker
 
     @property
-    def _tid(self) -> int | None:
+    def tid(self) -> int | None:
+        """The native id of the thread it runs in (introspection: priority, affinity)."""
         return self._worker.tid
+
+    @property
+    def abandoned(self) -> bool:
+        """:meth:`abandon` was called while it still ran (its thread finishes at the lowest priority)."""
+        return self._worker.abandoned
 
     def result(self):
         return self.future.result()
@@ -371,14 +378,6 @@ def _cache_file() -> Path | None:
 
     d = private_dir()
     return None if d is None else d / CACHE_FILE
-
-
-def cpus_allowed() -> int:
-    """CPUs this process may run on (its affinity mask), else the machine's count."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 _HEX16 = re.compile(r"[0-9a-f]{16}")
@@ -417,17 +416,6 @@ def usable_entry(e: dict, threads: int) -> bool:
     """A cached split is used only if it is one of the candidates of this thread budget (so its
     counts are within the budget — a split measured for more threads is never reused for fewer)."""
     return (e["ort"], e["cv"], e["schedule"]) in candidates(threads) and max(e["ort"], e["cv"]) <= threads
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), or what :mod:`platform` knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def model_digest(model_path, memo: dict | None = None) -> str:
@@ -547,70 +535,137 @@ def build_pool(
     return workers, apr, holder["x"]
 
 
-def choose_split(
-    model_path, threads: int, make_apr, feature_options, use_cache: bool = True, sample: np.ndarray | None = None
-) -> tuple[SplitChoice, object, list[int]]:
-    """(the fastest measured split, the APR session built for it, that session's pool thread ids for the
-    hand-off).  ``make_apr(ort_threads, spinning)`` builds an :class:`~ksapr.runtime.apr.OnnxApr`
-    (spinning for the sequential split only).  ``sample``:
-    a SIFT input typical of the scene (the selector passes a database image; SIFT's cost follows the
-    content, and which schedule wins depends on whether SIFT or the APR takes longer), else synthetic."""
-    from ksapr.cache import read_json_entry, warn
-    from ksapr.runtime.features import FeatureExtractor
+@dataclass
+class ChosenSplit:
+    """What :func:`choose_split` returns: the split, the APR session built for it, and that session's
+    pool thread ids (what the hand-off moves; empty unless the split is the hand-off)."""
 
-    if threads > cpus_allowed() and use_cache:
-        use_cache = False  # more threads than CPUs: measured, never cached (nor taken from the cache)
-    path = _cache_file() if use_cache else None
-    cache = (read_json_entry(path, validate_cache) if path is not None else None) or {
-        "version": CACHE_VERSION, "hashes": {}, "entries": {}}  # fmt: skip
-    gray = _synthetic_gray(feature_options.crop) if sample is None else np.ascontiguousarray(sample)
-    key = cache_key(model_path, threads, cache["hashes"])
-    key += "|" + hashlib.sha256(gray.tobytes() + str(gray.shape).encode()).hexdigest()[:12]
-    hit = cache["entries"].get(key) if path is not None else None
-    if hit is not None and not usable_entry(hit, threads):
-        warn(f"ksapr cache entry {path}: split {hit['ort']}+{hit['cv']} {hit['schedule']} is not a candidate for "
-             f"{threads} threads; measuring again")  # fmt: skip
-        hit = None
-    if hit:
-        c = SplitChoice(hit["ort"], hit["cv"], hit["schedule"], "cache", hit.get("candidates_ms", {}))
-        if c.schedule != "handoff" or handoff_supported():
-            workers, apr, _ = build_pool(make_apr, c.ort, c.schedule == "sequential", c.schedule == "handoff")
-            if c.schedule != "handoff" or workers:
-                return c, apr, workers
-    ex = FeatureExtractor(feature_options)
-    built = {}
-    cands = []
-    all_cands = candidates(threads)
-    for a, b, sched in all_cands:
-        spin = sched == "sequential"
-        if (a, spin) not in built:
-            find = not spin and any(c[0] == a and c[2] == "handoff" for c in all_cands)
-            built[a, spin] = build_pool(make_apr, a, spin, find)
-        if sched == "handoff" and not built[a, spin][0]:
-            continue  # the pool's threads could not be told apart: no hand-off here
-        cands.append((a, b, sched))
-    handoffs = {a: CoreHandoff(built[a, False][0], threads) for a, _, sched in cands if sched == "handoff"}
-    times: dict = {c: [] for c in cands}
-    for rep in range(6):  # interleaved, so a slow phase of the machine hits every candidate alike
-        for a, b, sched in cands:
-            _, apr, x = built[a, sched == "sequential"]
-            t = run_schedule(lambda apr=apr, x=x: apr.infer(x), lambda: ex(gray), b, sched, handoffs.get(a))
+    choice: SplitChoice
+    apr: object
+    workers: list[int] = field(default_factory=list)
+
+
+@dataclass
+class SplitCache:
+    """The thread-split cache file (``thread_splits.json`` in the private cache folder of
+    :mod:`ksapr.cache`: ``$KSAPR_CACHE_DIR``, else ``$XDG_CACHE_HOME/ksapr``, else ``~/.cache/ksapr``).
+    Delete the file (or the folder) to measure again; a corrupt file is ignored with a warning and
+    rewritten.  ``path`` None: no cache (disabled, or no private folder)."""
+
+    path: Path | None
+    content: dict
+
+    @classmethod
+    def open(cls, use: bool = True) -> SplitCache:
+        from ksapr.cache import read_json_entry
+
+        path = _cache_file() if use else None
+        content = read_json_entry(path, validate_cache) if path is not None else None
+        return cls(path, content or {"version": CACHE_VERSION, "hashes": {}, "entries": {}})
+
+    def key(self, model_path, threads: int, gray: np.ndarray) -> str:
+        k = cache_key(model_path, threads, self.content["hashes"])
+        return k + "|" + hashlib.sha256(gray.tobytes() + str(gray.shape).encode()).hexdigest()[:12]
+
+    def get(self, key: str, threads: int) -> SplitChoice | None:
+        """The cached split of ``key``, if it is a candidate of this budget (warns when it is not)."""
+        from ksapr.cache import warn
+
+        hit = self.content["entries"].get(key) if self.path is not None else None
+        if hit is not None and not usable_entry(hit, threads):
+            warn(f"ksapr cache entry {self.path}: split {hit['ort']}+{hit['cv']} {hit['schedule']} is not a "
+                 f"candidate for {threads} threads; measuring again")  # fmt: skip
+            return None
+        if not hit:
+            return None
+        return SplitChoice(hit["ort"], hit["cv"], hit["schedule"], "cache", hit.get("candidates_ms", {}))
+
+    def put(self, key: str, c: SplitChoice) -> None:
+        """Record ``c`` under ``key`` (atomically; a failure to write is a warning)."""
+        from ksapr.cache import warn, write_entry
+
+        if self.path is None:
+            return
+        self.content["entries"][key] = {"ort": c.ort, "cv": c.cv, "schedule": c.schedule,
+                                        "candidates_ms": c.candidates_ms}  # fmt: skip
+        try:
+            write_entry(self.path, json.dumps(self.content, indent=1).encode())
+        except OSError as e:
+            warn(f"ksapr cache entry {self.path}: not written ({e.strerror or e})")
+
+
+@dataclass
+class SplitCandidates:
+    """The candidates of a budget that can run here, with the APR sessions they share:
+    ``sessions[(ort, spinning)]`` = (pool thread ids, session, a warmed-up input)."""
+
+    threads: int
+    splits: list[tuple[int, int, str]]
+    sessions: dict
+
+    @classmethod
+    def build(cls, make_apr, threads: int) -> SplitCandidates:
+        built: dict = {}
+        cands = []
+        all_cands = candidates(threads)
+        for a, b, sched in all_cands:
+            spin = sched == "sequential"
+            if (a, spin) not in built:
+                find = not spin and any(c[0] == a and c[2] == "handoff" for c in all_cands)
+                built[a, spin] = build_pool(make_apr, a, spin, find)
+            if sched == "handoff" and not built[a, spin][0]:
+                continue  # the pool's threads could not be told apart: no hand-off here
+            cands.append((a, b, sched))
+        return cls(threads, cands, built)
+
+    def chosen(self, c: SplitChoice) -> ChosenSplit:
+        workers, apr, _ = self.sessions[c.ort, c.schedule == "sequential"]
+        return ChosenSplit(c, apr, workers)
+
+
+def measure_splits(cands: SplitCandidates, sift, repeats: int = 6) -> SplitChoice:
+    """Every candidate run ``repeats`` times (the first dropped), interleaved so a slow phase of the
+    machine hits every candidate alike; the one with the smallest median."""
+    handoffs = {a: CoreHandoff(cands.sessions[a, False][0], cands.threads)
+                for a, _, sched in cands.splits if sched == "handoff"}  # fmt: skip
+    times: dict = {c: [] for c in cands.splits}
+    for rep in range(repeats):
+        for a, b, sched in cands.splits:
+            _, apr, x = cands.sessions[a, sched == "sequential"]
+            t = run_schedule(lambda apr=apr, x=x: apr.infer(x), sift, b, sched, handoffs.get(a))
             if rep:
                 times[(a, b, sched)].append(t)
     results = {c: float(np.median(v)) for c, v in times.items()}
     best = min(results, key=results.get)
-    c = SplitChoice(best[0], best[1], best[2], "measured",
-                    {f"ort{a}_cv{b}_{sc}": v for (a, b, sc), v in results.items()})  # fmt: skip
-    if path is not None:
-        from ksapr.cache import write_entry
+    return SplitChoice(best[0], best[1], best[2], "measured",
+                       {f"ort{a}_cv{b}_{sc}": v for (a, b, sc), v in results.items()})  # fmt: skip
 
-        cache["entries"][key] = {"ort": c.ort, "cv": c.cv, "schedule": c.schedule, "candidates_ms": c.candidates_ms}
-        try:
-            write_entry(path, json.dumps(cache, indent=1).encode())
-        except OSError as e:
-            warn(f"ksapr cache entry {path}: not written ({e.strerror or e})")
-    workers, apr, _ = built[c.ort, c.schedule == "sequential"]
-    return c, apr, workers
+
+def choose_split(
+    model_path, threads: int, make_apr, feature_options, use_cache: bool = True, sample: np.ndarray | None = None
+) -> ChosenSplit:
+    """The fastest split (from the :class:`SplitCache`, else measured by :func:`measure_splits` and
+    cached) with the APR session built for it.  ``make_apr(ort_threads, spinning)`` builds an
+    :class:`~ksapr.runtime.apr.OnnxApr` (spinning for the sequential split only).  ``sample``: a SIFT
+    input typical of the scene (the selector passes a database image; SIFT's cost follows the content,
+    and which schedule wins depends on whether SIFT or the APR takes longer), else synthetic."""
+    from ksapr.runtime.features import FeatureExtractor
+
+    if threads > cpus_allowed():
+        use_cache = False  # more threads than CPUs: measured, never cached (nor taken from the cache)
+    cache = SplitCache.open(use_cache)
+    gray = _synthetic_gray(feature_options.crop) if sample is None else np.ascontiguousarray(sample)
+    key = cache.key(model_path, threads, gray)
+    c = cache.get(key, threads)
+    if c is not None and (c.schedule != "handoff" or handoff_supported()):
+        workers, apr, _ = build_pool(make_apr, c.ort, c.schedule == "sequential", c.schedule == "handoff")
+        if c.schedule != "handoff" or workers:
+            return ChosenSplit(c, apr, workers)
+    ex = FeatureExtractor(feature_options)
+    cands = SplitCandidates.build(make_apr, threads)
+    c = measure_splits(cands, lambda: ex(gray))
+    cache.put(key, c)
+    return cands.chosen(c)
 
 
 # -- the selector's schedule: one interface, one implementation per schedule ------------------------
@@ -779,8 +834,8 @@ def build_schedule(
     apr = None
     if model is not None:
         if fast and auto_split and not explicit:
-            split, apr, workers = choose_split(model, threads, make_apr, feature_options,
-                                               sample=sample() if sample else None)  # fmt: skip
+            chosen = choose_split(model, threads, make_apr, feature_options, sample=sample() if sample else None)
+            split, apr, workers = chosen.choice, chosen.apr, chosen.workers
             ort, cv = split.ort, split.cv
         elif name == "handoff":
             workers, apr, _ = build_pool(make_apr, ort)

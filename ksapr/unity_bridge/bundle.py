@@ -27,7 +27,16 @@ import numpy as np
 
 from ksapr import __version__
 from ksapr.errors import BundleError, KsaprError
-from ksapr.io import atomic_dir, atomic_path, check_output, files_under, read_bytes_bounded, read_json_bounded
+from ksapr.io import (
+    atomic_dir,
+    atomic_path,
+    check_output,
+    files_under,
+    json_or_none,
+    read_bytes_bounded,
+    read_json_bounded,
+    register_output_kind,
+)
 from ksapr.io import sha256_file as sha256
 from ksapr.runtime.conventions import check_conventions
 
@@ -648,3 +657,31 @@ def bundle_readme(scene: str, v: dict, lint, orientation: str = "landscape_left"
   {v["FEAT_RESIZE"]}² → centre crop {v["FEAT_CROP"]}², gray. At most one query SIFT runs at any moment
   ("defer, never drop"); `ksapr-export unity --simulate DIR --app` runs this very component under mono.
 """
+
+
+def _is_bundle_zip(p: Path) -> bool:
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(p) as z:
+            return any(
+                n.startswith("Assets/StreamingAssets/KSAPR/") and n.endswith("/manifest.json") for n in z.namelist()
+            )
+    except (zipfile.BadZipFile, OSError):
+        return False
+
+
+def _is_bundle_dir(d: Path) -> bool:
+    found = list(d.glob("Assets/StreamingAssets/KSAPR/*/manifest.json"))
+    if len(found) != 1:
+        return False
+    man = json_or_none(found[0])
+    try:
+        listed = set(man["files"]) | {found[0].relative_to(d).as_posix()}
+    except (KeyError, TypeError):
+        return False
+    return "ksapr_version" in man and files_under(d) <= listed
+
+
+register_output_kind("zip", False, _is_bundle_zip, "a zipped ksapr Unity bundle")
+register_output_kind("bundle", True, _is_bundle_dir, "a ksapr Unity bundle (whose manifest lists every file in it)")

@@ -51,7 +51,8 @@ class SimulationReport:
         return asdict(self)
 
 
-def _tools() -> dict:
+def simulation_tools() -> dict:
+    """The tools --simulate needs ({name: path}); one BundleError naming the missing ones and their packages."""
     tools = {t: shutil.which(t) for t in ("mcs", "mono", "g++", "pkg-config")}
     missing = [t for t, p in tools.items() if p is None]
     if missing:
@@ -145,7 +146,7 @@ def build_verified(bundle: Path, names, harness: list, defines: list, prefix: st
     from ksapr.cache import temp_dir
     from ksapr.unity_bridge.bundle import snapshot_code
 
-    tools = _tools()
+    tools = simulation_tools()
     libdir = build_shim(tools)
     with temp_dir("sim-src") as d:
         srcs = snapshot_code(bundle_sources(bundle, names), d)
