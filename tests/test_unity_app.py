@@ -147,17 +147,9 @@ def test_app_load_failure_is_one_error_naming_the_file(synth_bundle, tmp_path, p
     from ksapr.errors import BundleError
 
     d, root = synth_bundle
-    b = tmp_path / "b"
-    shutil.copytree(d / "b", b)
-    db = next(b.glob("Assets/StreamingAssets/KSAPR/*/database.ksdb"))
-    data = bytearray(db.read_bytes())
-    if damage == "truncate":
-        data = data[:1000]
-    else:
-        data[len(data) // 2] ^= 1
-    db.write_bytes(bytes(data))
     with pytest.raises(BundleError) as e:
-        simulate_app(str(b), str(d / "gt.txt"), str(root), "fast", "", platform=platform, rounds=1, compare=False)
+        simulate_app(str(d / "b"), str(d / "gt.txt"), str(root), "fast", "", platform=platform, rounds=1,
+                     compare=False, damage_db=damage)  # fmt: skip
     msg = str(e.value)
     assert "cannot load " in msg and "database.ksdb" in msg and why in msg and msg.count("KS-APR: cannot load") == 1, (
         msg

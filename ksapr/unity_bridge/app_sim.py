@@ -45,6 +45,23 @@ def compile_app(bundle: Path, layout: str = "3.0.2") -> tuple[Path, Path]:
     return sim.build_verified(bundle, (*SCRIPTS, SAMPLE), harness, defines, "app")
 
 
+def _damaged_copy(streaming: Path, dest: Path, scene_rel: str, how: str) -> Path:
+    """``streaming`` copied to ``dest`` with the scene's database truncated to 1 000 bytes or one bit flipped."""
+    import shutil
+
+    if how not in ("truncate", "flip"):
+        raise BundleError(f"damage_db must be 'truncate' or 'flip', got {how!r}")
+    shutil.copytree(streaming, dest)
+    db = dest / scene_rel / "database.ksdb"
+    data = bytearray(db.read_bytes())
+    if how == "truncate":
+        del data[1000:]
+    else:
+        data[len(data) // 2] ^= 1
+    db.write_bytes(bytes(data))
+    return dest
+
+
 def _pipeline_frames(bundle: str, pred: str, image_root: str, mode: str) -> dict:
     from ksapr.unity_bridge.simulate import simulate
 
@@ -66,8 +83,13 @@ def simulate_app(
     layout: str = "3.0.2",
     rounds: int = 2,
     compare: bool = True,
+    damage_db: str | None = None,
 ) -> dict:
-    """Run the harness; the report ``ksapr-export unity --simulate BUNDLE --app --json`` prints."""
+    """Run the harness; the report ``ksapr-export unity --simulate BUNDLE --app --json`` prints.
+
+    ``damage_db`` ("truncate" | "flip") injects a load fault: the harness's StreamingAssets are then a
+    copy whose database is damaged that way, made after the bundle itself was verified (a verifier never
+    runs a bundle whose files fail the manifest, so a damaged bundle would never reach the component)."""
     from ksapr.cache import temp_dir
     from ksapr.imageio import read_image
     from ksapr.runtime.apr import PreprocessRule
@@ -92,10 +114,13 @@ def simulate_app(
         raise BundleError(f"{root}: not simulated — " + "; ".join(rep.problems))
     libdir, exe = compile_app(root, layout)
     scene_rel = mpath.parent.relative_to(root / "Assets" / "StreamingAssets").as_posix()
+    streaming = root / "Assets" / "StreamingAssets"
     with temp_dir("app") as tmp:
+        if damage_db is not None:
+            streaming = _damaged_copy(streaming, tmp / "streaming", scene_rel, damage_db)
         (tmp / "dump").mkdir()
         out = tmp / "out.json"
-        argv = [shutil.which("mono"), str(exe), "--streaming", str(root / "Assets" / "StreamingAssets"), "--scene", scene_rel,
+        argv = [shutil.which("mono"), str(exe), "--streaming", str(streaming), "--scene", scene_rel,
                 "--poses", str(pred), "--image-root", str(image_root), "--mode", mode, "--faults", ",".join(kinds),
                 "--nocand", str(nocand), "--dump", str(tmp / "dump"), "--dump-n", str(dump_n), "--latency", str(latency),
                 "--tick-ms", str(tick_ms), "--platform", platform, "--persistent", str(tmp / "persistent"),
