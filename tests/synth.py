@@ -100,6 +100,25 @@ def make_nerf(root: Path, n=6, missing=2, seed=2) -> Path:
     return root
 
 
+def rows_with_sq_norms(sq_norms, dim: int = 128, seed: int = 0) -> np.ndarray:
+    """uint8 rows whose squared L2 norms are exactly ``sq_norms`` (each ≤ dim · 255²): the distances of
+    a zero query to them are exactly the square roots, so ties and ratio boundaries can be built."""
+    import math
+
+    rng = np.random.default_rng(seed)
+    out = np.zeros((len(sq_norms), dim), np.uint8)
+    for i, v in enumerate(sq_norms):
+        vals, rem = [], int(v)
+        while rem:
+            x = min(255, math.isqrt(rem))
+            vals.append(x)
+            rem -= x * x
+        if len(vals) > dim:
+            raise ValueError(f"{v} needs {len(vals)} > {dim} components")
+        out[i, rng.permutation(dim)[: len(vals)]] = vals
+    return out
+
+
 def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="", nan=False, busy: int = 0) -> Path:
     """A tiny APR in the canonical interface (no torch): outputs ``pose`` (+ 0 × mean pixel).
     ``busy``: that many 3×3 convolutions with 64 channels before the mean, so the model has real

@@ -123,7 +123,7 @@ def test_gemm_equals_bf_on_random_and_real(scene):
 
 def test_gemm_prepared_sides_and_sessions_stay_exact():
     """Keyed train sets: prepared once, a packed-constant session from the second use, LRU eviction
-    of sessions and prepared sets, and a key reused for different contents rebuilds."""
+    of sessions and prepared sets; a key reused for a train set of another shape, or a bare index, is refused."""
     rng = np.random.default_rng(3)
     bf = BFMatcher()
     a = rng.integers(0, 200, (300, 128)).astype(np.uint8)
@@ -134,14 +134,17 @@ def test_gemm_prepared_sides_and_sessions_stay_exact():
         g = GemmMatcher(2, "ort", sessions=sessions, prepared=prepared)
         for rnd in range(3):
             for k, t in enumerate(trains):
-                assert np.array_equal(g.mask(a, t, 0.8, key=k), bf.mask(a, t, 0.8)), (rnd, k)
+                assert np.array_equal(g.mask(a, t, 0.8, key=("t", k)), bf.mask(a, t, 0.8)), (rnd, k)
         live = sum(s.session is not None for s in g._prepared.values())
         assert len(g._prepared) == prepared and live == (1 if prepared == 3 else 0)
     g2 = GemmMatcher(1, "ort")
     for _ in range(3):
         g2.mask(a, trains[0], 0.8, key="x")
     assert g2._prepared["x"].session is not None
-    assert np.array_equal(g2.mask(a, trains[1], 0.8, key="x"), bf.mask(a, trains[1], 0.8))  # other shape
+    with pytest.raises(KsaprError, match="same descriptors"):
+        g2.mask(a, trains[1], 0.8, key="x")  # another shape under the same key
+    with pytest.raises(KsaprError, match="bare index"):
+        g2.mask(a, trains[1], 0.8, key=3)
 
 
 @pytest.mark.skipif(not FUSED, reason=f"fused kernel: {fused_kernel_status()}")

@@ -390,11 +390,11 @@ def matcher_comparison(db, threads, pairs: int = 20, repeat: int = 5) -> dict:
         i, j = (int(v) for v in rng.choice(db.n, 2, replace=False))
         a, b = db.features(i)[1], db.features(j)[1]
         sizes.append((len(a), len(b)))
-        agree += bf.count(a, b, ratio) == gm.count(a, b, ratio, key=j)
+        agree += bf.count(a, b, ratio) == gm.count(a, b, ratio, key=(db, j))
         r = interleaved_ms(
             {
                 "bf": lambda: bf.count(a, b, ratio),
-                "gemm": lambda: gm.count(a, b, ratio, key=j),
+                "gemm": lambda: gm.count(a, b, ratio, key=(db, j)),
                 "gemm_cold": lambda: gm.count(a, b, ratio),
             },
             repeat,

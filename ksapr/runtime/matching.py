@@ -160,8 +160,12 @@ class GemmMatcher:
     ``threads``: onnxruntime intra-op threads for the ``ort`` backend (the fused kernel runs on the
     calling thread: on this 2-vCPU machine a second thread did not make it faster).
 
-    A train set passed with a ``key`` (the runtime passes the database index; a key must always name
-    the same descriptors) is prepared once.  With ``ort``, from its second use on it also gets its own
+    A train set passed with a ``key`` is prepared once.  A key is the train set's identity: where it
+    came from and which one it is — the runtime passes ``(database, index)``, the open
+    :class:`~ksapr.runtime.database.Database` (compared by identity; its bytes never change while it
+    is open) and the image index, so one matcher shared by several databases never mixes their images
+    up.  A bare index is refused (it cannot tell two databases apart), and a key seen again with a
+    train set of another shape is an error, never a silent rebuild.  With ``ort``, from its second use on it also gets its own
     small session with B as a packed constant (about 30 % faster per match; ~1 ms to build).  At most
     ``sessions`` such sessions are kept, least recently used first out, and ``prepared`` prepared sets."""
 
@@ -199,9 +203,19 @@ class GemmMatcher:
         fused = self.backend == "fused" and b.shape[1] == 128  # the kernel's width (SIFT)
         if key is None:
             return _TrainSide(b, fused)
+        if isinstance(key, (int, np.integer)):
+            raise KsaprError(
+                f"GEMM matcher key {key!r} is a bare index, which cannot tell two databases apart; "
+                "pass (database, index)"
+            )
         with self._lock:
             side = self._prepared.get(key)
-            if side is None or side.shape != b.shape:  # a key must name fixed contents; cheap guard
+            if side is not None and side.shape != b.shape:
+                raise KsaprError(
+                    f"GEMM matcher key {key!r} named a {side.shape[0]}×{side.shape[1]} train set and now a "
+                    f"{b.shape[0]}×{b.shape[1]} one; a key must always name the same descriptors"
+                )
+            if side is None:
                 side = self._prepared[key] = _TrainSide(b, fused)
                 if len(self._prepared) > self.max_prepared:
                     old, _ = self._prepared.popitem(last=False)
@@ -247,7 +261,7 @@ class GemmMatcher:
     def nearest_two_sq(self, query: np.ndarray, train: np.ndarray, key=None) -> tuple[np.ndarray, np.ndarray]:
         """Exact smallest and second-smallest squared L2 distances (integer arrays) of each query row.
 
-        ``key`` names a train set that recurs (a database image index): its prepared form is reused."""
+        ``key`` names a train set that recurs (``(database, index)``): its prepared form is reused."""
         a = np.ascontiguousarray(query, dtype=np.uint8)
         b = np.ascontiguousarray(train, dtype=np.uint8)
         side = self._train_side(b, key)

@@ -397,7 +397,7 @@ class KeyframeSelector:
             _kp, q_desc = self._query_features(image if features_from is None else features_from, tm)
             db_desc = self._db_descriptors(j, tm)
         t2 = _now()
-        res.matches = self.matcher.count(q_desc, db_desc, self.ratio, key=j)  # key: reuse the DB side
+        res.matches = self.matcher.count(q_desc, db_desc, self.ratio, key=(self.db, j))  # this database's image j
         tm["match"] = 1e3 * (_now() - t2)
         res.keyframe = res.matches >= self.gamma
         res.reason = Reason.KEYFRAME if res.keyframe else Reason.FEW_MATCHES

@@ -1,0 +1,135 @@
+"""The match stage at its boundaries: the prepared-train-set cache's identity (database and image, not a
+shape), and BFMatcher's tie rule (``best < ratio · second`` on float32 distances) in every backend."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synth import rows_with_sq_norms
+
+from ksapr.errors import KsaprError
+from ksapr.runtime.matching import BFMatcher, GemmMatcher, fused_kernel_status
+
+BACKENDS = ["ort", "numpy"] + (["fused"] if fused_kernel_status() == "available" else [])
+
+
+def _matchers():
+    return [GemmMatcher(1, b) for b in BACKENDS]
+
+
+def _f32_rule(b2, s2, ratio) -> bool:
+    """BFMatcher's decision from exact squared distances: float32 sqrt, compared in double."""
+    return float(np.sqrt(np.float32(b2))) < ratio * float(np.sqrt(np.float32(s2)))
+
+
+def test_one_matcher_two_databases_with_equal_shapes():
+    """Image 0 of two databases has the same descriptor count (a max_features cap): keyed by
+    (database, index), a shared matcher never counts against the other database's image."""
+    rng = np.random.default_rng(0)
+    q = rng.integers(0, 120, (150, 128)).astype(np.uint8)
+    db_a, db_b = object(), object()  # stand-ins for two open databases (compared by identity)
+    train = {db_a: rng.integers(0, 120, (200, 128)).astype(np.uint8), db_b: q[rng.permutation(150)[:100]]}
+    train[db_b] = np.concatenate([train[db_b], rng.integers(0, 120, (100, 128)).astype(np.uint8)])
+    bf = BFMatcher()
+    want = {k: bf.count(q, t, 0.7) for k, t in train.items()}
+    assert want[db_a] != want[db_b]  # a mix-up shows
+    for g in _matchers():
+        for _ in range(3):  # from the second use on, the ort backend has a packed session per key
+            for k, t in train.items():
+                assert g.count(q, t, 0.7, key=(k, 0)) == want[k], g.backend
+    with pytest.raises(KsaprError, match="bare index"):
+        GemmMatcher(1, "numpy").count(q, train[db_a], 0.7, key=np.int64(0))
+
+
+def test_zero_distance_duplicates_are_rejected_as_bfmatcher_does():
+    """A query descriptor with two identical database copies: best = second = 0, and 0 < 0.7 · 0 is
+    false, so it is no good match; with one copy it is (second > 0)."""
+    rng = np.random.default_rng(1)
+    t = rng.integers(0, 200, (40, 128)).astype(np.uint8)
+    t[17] = t[3]  # a duplicate in another SIMD lane of the fused kernel …
+    t[35] = t[5]  # … and in the same lane of the next 32-descriptor step
+    t[19] = t[3]  # three copies
+    q = t[[3, 5, 9, 17, 20]].copy()
+    want = np.array([False, False, True, False, True])
+    for ratio in (0.7, 1.0):
+        assert np.array_equal(BFMatcher().mask(q, t, ratio), want)
+        for g in _matchers():
+            assert np.array_equal(g.mask(q, t, ratio), want), (g.backend, ratio)
+            assert np.array_equal(g.mask(q, t, ratio, key=("dup", ratio)), want), (g.backend, ratio)
+
+
+def _boundary_cases() -> list[tuple[float, int, int]]:
+    """(ratio, best², second²): exact ties best = ratio · second, and pairs whose decision depends on
+    computing the square roots in float32 (as OpenCV does) rather than in double."""
+    cases = [(0.5, 1, 4), (0.5, 4, 16), (0.75, 9, 16), (0.75, 36, 64), (0.8, 16, 25), (0.7, 49, 100), (1.0, 7, 7)]
+    cases += [(r, b + 1, s) for r, b, s in cases[:6]] + [(r, b - 1, s) for r, b, s in cases[:6] if b > 1]
+    s2 = np.arange(1000, 400_000, 7, dtype=np.int64)
+    for ratio in (0.7, 0.8):
+        b2 = np.rint((ratio * np.sqrt(s2)) ** 2).astype(np.int64)
+        f32 = np.sqrt(b2.astype(np.float32)).astype(np.float64) < ratio * np.sqrt(s2.astype(np.float32))
+        f64 = np.sqrt(b2.astype(np.float64)) < ratio * np.sqrt(s2.astype(np.float64))
+        cases += [(ratio, int(b2[i]), int(s2[i])) for i in np.flatnonzero(f32 != f64)[:6]]
+    return cases
+
+
+def test_exact_ratio_ties_and_float32_boundaries_match_bfmatcher():
+    cases = _boundary_cases()
+    assert sum(_f32_rule(b, s, r) != (np.sqrt(b) < r * np.sqrt(s)) for r, b, s in cases) >= 10  # float32 decides
+    assert any(not _f32_rule(b, s, r) for r, b, s in cases[:7])  # exact equality is not a good match
+    zero = np.zeros((1, 128), np.uint8)
+    bf, gms = BFMatcher(), _matchers()
+    for r, b2, s2 in cases:
+        t = rows_with_sq_norms([s2, b2, s2 + 5000])  # a zero query: distances are the norms
+        want = _f32_rule(b2, s2, r)
+        assert bool(bf.mask(zero, t, r)[0]) is want, (r, b2, s2)
+        for g in gms:
+            d1, d2 = g.nearest_two_sq(zero, t)
+            assert (int(d1[0]), int(d2[0])) == (b2, s2), g.backend
+            assert bool(g.mask(zero, t, r)[0]) is want, (g.backend, r, b2, s2)
+
+
+@pytest.mark.shared
+def test_capped_fox_database_paper_equals_fast_frame_by_frame(shared_data, tmp_path):
+    """max_features 200: most fox images then have exactly 200 descriptors.  Paper (BFMatcher on SIFT
+    of the stored image) = fast (GEMM on stored descriptors) frame by frame, also when one fast matcher
+    serves two such databases, interleaved (an app switching maps): image j of one database is never
+    matched for image j of the other."""
+    from dataclasses import replace
+
+    from ksapr.datasets import load_dataset
+    from ksapr.export.dbpack import PackOptions, pack_dataset
+    from ksapr.runtime.database import open_database
+    from ksapr.runtime.features import FeatureOptions
+    from ksapr.runtime.selector import KeyframeSelector, SelectorOptions
+
+    ds = load_dataset(shared_data / "fox")
+    idx = np.arange(len(ds))
+    dbs, queries = [], []
+    for s in (0, 1):  # two databases: every 5th photo (offset s) held out as a query
+        held = idx % 5 == s
+        keep = idx[~held]
+        sub = replace(ds, names=[ds.names[i] for i in keep], paths=[ds.paths[i] for i in keep],
+                      poses=ds.poses.subset(keep))  # fmt: skip
+        path = tmp_path / f"cap{s}.ksdb"
+        pack_dataset(sub, path, PackOptions(d_th=1.0, gamma=30, features=FeatureOptions(max_features=200),
+                                            progress=False, workers=2))  # fmt: skip
+        dbs.append(open_database(path))
+        queries.append(ds.poses.subset(idx[held]))
+    counts = dbs[0].feature_counts()
+    assert (counts == 200).sum() >= 30  # the shared count the shape guard could not tell apart
+    paper = []
+    for db, q in zip(dbs, queries):
+        with KeyframeSelector(SelectorOptions(db, predictions=q, mode="paper")) as sel:
+            paper.append([sel.process_file(shared_data / "fox" / n, n) for n in q.names])
+    fast = [KeyframeSelector(SelectorOptions(db, predictions=q, mode="fast")) for db, q in zip(dbs, queries)]
+    fast[1].matcher = fast[0].matcher
+    got = [[], []]
+    for k in range(len(queries[0].names)):
+        for s in (0, 1):
+            n = queries[s].names[k]
+            got[s].append(fast[s].process_file(shared_data / "fox" / n, n))
+    for s in (0, 1):
+        fast[s].close()
+        dbs[s].close()
+        assert [(r.name, r.db_index, r.matches) for r in got[s]] == [(r.name, r.db_index, r.matches) for r in paper[s]]
+        assert all(r.matches is not None and r.matches > 0 for r in got[s])
