@@ -5,13 +5,17 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("KSAPR_SHARED_DATA", REPO.parent / "shared" / "data"))
+CI = os.environ.get("CI") == "true"
+#: Skip reasons that no install can fix, allowed under CI=true: the CPU or OS lacks a feature, or the
+#: shared data is not beside the checkout.  Every other skip (a missing tool or package) fails under CI.
+CI_ALLOWED_SKIPS = ("platform:", "no shared data:")
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """``../shared/data`` beside the checkout; tests that need it skip cleanly when it is absent."""
     if not (SHARED / "README.md").is_file():
-        pytest.skip(f"shared data not found at {SHARED} (set KSAPR_SHARED_DATA or place ../shared/data)")
+        pytest.skip(f"no shared data: not found at {SHARED} (set KSAPR_SHARED_DATA or place ../shared/data)")
     return SHARED
 
 
@@ -20,6 +24,34 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "shared_data" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.shared)
+
+
+def _skip_reason(longrepr) -> str:
+    text = longrepr[2] if isinstance(longrepr, tuple) else str(longrepr)
+    return text.removeprefix("Skipped: ")
+
+
+def _fail_skip_under_ci(rep) -> None:
+    """Under CI=true a skip is a failure, unless its reason is one of :data:`CI_ALLOWED_SKIPS`: CI's
+    ``.ci/run`` installs every tool and package the tests use, so a skip means an install broke."""
+    if not (CI and rep.skipped) or hasattr(rep, "wasxfail"):
+        return
+    reason = _skip_reason(rep.longrepr)
+    if not reason.startswith(CI_ALLOWED_SKIPS):
+        rep.outcome = "failed"
+        rep.longrepr = f"CI=true: a skip is a failure here (.ci/run installs every tool the tests use): {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_skip_under_ci(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield  # a module-level importorskip skips the whole module at collection
+    _fail_skip_under_ci(outcome.get_result())
 
 
 def need_tools(*names: str) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -103,8 +104,6 @@ def make_nerf(root: Path, n=6, missing=2, seed=2) -> Path:
 def rows_with_sq_norms(sq_norms, dim: int = 128, seed: int = 0) -> np.ndarray:
     """uint8 rows whose squared L2 norms are exactly ``sq_norms`` (each ≤ dim · 255²): the distances of
     a zero query to them are exactly the square roots, so ties and ratio boundaries can be built."""
-    import math
-
     rng = np.random.default_rng(seed)
     out = np.zeros((len(sq_norms), dim), np.uint8)
     for i, v in enumerate(sq_norms):
@@ -117,6 +116,45 @@ def rows_with_sq_norms(sq_norms, dim: int = 128, seed: int = 0) -> np.ndarray:
             raise ValueError(f"{v} needs {len(vals)} > {dim} components")
         out[i, rng.permutation(dim)[: len(vals)]] = vals
     return out
+
+
+def rodrigues(axis, angle) -> np.ndarray:
+    """Rotation matrix about ``axis`` by ``angle`` (Rodrigues), written independently of ksapr.pose."""
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
+
+
+def quat_wxyz(r) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (any sign), independent of ksapr.pose."""
+    w = math.sqrt(max(0.0, 1 + np.trace(r))) / 2
+    if w > 0.1:
+        return np.array(
+            [w, (r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w)]
+        )
+    i = int(np.argmax(np.diag(r)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    v = np.zeros(3)
+    v[i] = math.sqrt(max(0.0, 1 + r[i, i] - r[j, j] - r[k, k])) / 2
+    v[j] = (r[j, i] + r[i, j]) / (4 * v[i])
+    v[k] = (r[k, i] + r[i, k]) / (4 * v[i])
+    return np.array([(r[k, j] - r[j, k]) / (4 * v[i]), *v])
+
+
+def matrix_xyzw(q) -> np.ndarray:
+    """Rotation matrix of a Unity-order quaternion (x, y, z, w)."""
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+
+
+def unity_expected(r: np.ndarray, axes: str) -> np.ndarray:
+    """The Unity camera's right, up and forward axes in Unity's world (Y flipped), from their meaning:
+    OpenCV cameras look down +z with y down, OpenGL cameras down −z with y up."""
+    right, y, z = r[:, 0], r[:, 1], r[:, 2]
+    up, fwd = (-y, z) if axes == "opencv" else (y, -z)
+    return np.diag([1.0, -1.0, 1.0]) @ np.stack([right, up, fwd], 1)
 
 
 def make_pose_onnx(path: Path, pose, size=(32, 32), pose_frame="", camera_axes="", nan=False, busy: int = 0) -> Path:

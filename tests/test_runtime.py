@@ -147,7 +147,7 @@ def test_gemm_prepared_sides_and_sessions_stay_exact():
         g2.mask(a, trains[1], 0.8, key=3)
 
 
-@pytest.mark.skipif(not FUSED, reason=f"fused kernel: {fused_kernel_status()}")
+@pytest.mark.skipif(not FUSED, reason=f"platform: fused kernel: {fused_kernel_status()}")
 def test_fused_kernel_exact_on_edges():
     """Sizes that are not multiples of the kernel's blocks, exact ties, the extreme values 0 and 255,
     one or two database descriptors, keyed reuse: the fused kernel's distances equal brute force."""

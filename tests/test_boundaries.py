@@ -1,0 +1,140 @@
+"""Every threshold at its edge: each parameter bound (on it, just inside, just outside), γ equality in
+the keyframe decision, the calibration's "farther than d_th", and the Unity pose conversion as a full
+matrix (every axis, both camera conventions, the handedness)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from synth import make_7scenes, matrix_xyzw, quat_wxyz, rodrigues, unity_expected
+
+from ksapr.errors import KsaprError
+from ksapr.params import D_TH_RANGE, DEFAULT_PARAMS, GAMMA_RANGE, KS_DEFAULTS, RATIO_RANGE, KsParams, ParameterError
+from ksapr.unity_bridge.pose_conversion import dataset_to_unity
+
+
+def _below(x: float) -> float:
+    return math.nextafter(x, -math.inf)
+
+
+def _above(x: float) -> float:
+    return math.nextafter(x, math.inf)
+
+
+D_LO, D_HI = D_TH_RANGE
+G_LO, G_HI = GAMMA_RANGE
+R_LO, R_HI = RATIO_RANGE
+PARAM_CASES = [  # (field, value, valid)
+    ("d_th", D_LO, True), ("d_th", _above(D_LO), True), ("d_th", _below(D_LO), False),
+    ("d_th", D_HI, True), ("d_th", _below(D_HI), True), ("d_th", _above(D_HI), False),
+    ("d_th", 0.0, False), ("d_th", -1.0, False), ("d_th", math.inf, False), ("d_th", math.nan, False),
+    ("gamma", G_LO, True), ("gamma", G_LO + 1, True), ("gamma", G_LO - 1, False),
+    ("gamma", G_HI, True), ("gamma", G_HI - 1, True), ("gamma", G_HI + 1, False),
+    ("gamma", 30.0, False), ("gamma", True, False), ("gamma", "30", False),
+    ("ratio", R_LO, False), ("ratio", _above(R_LO), True), ("ratio", -0.1, False),  # (0, 1]: 0 excluded
+    ("ratio", R_HI, True), ("ratio", _below(R_HI), True), ("ratio", _above(R_HI), False),
+    ("ratio", math.nan, False), ("ratio", math.inf, False), ("ratio", "0.7", False),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("field, value, valid", PARAM_CASES, ids=[f"{f}={v!r}" for f, v, _ in PARAM_CASES])
+def test_parameter_bounds(field, value, valid):
+    base = {"d_th": 0.5, "gamma": 30, "ratio": 0.7}
+    p = KsParams(**{**base, field: value})
+    if valid:
+        assert p.validate("flag --x") is p
+        assert getattr(DEFAULT_PARAMS.override(**{field: value}), field) == value
+    else:
+        with pytest.raises(ParameterError, match=rf"^flag --x: {field} "):
+            p.validate("flag --x")
+        with pytest.raises(ParameterError, match=rf"^{field} "):
+            DEFAULT_PARAMS.override(**{field: value})
+
+
+def test_override_keeps_what_is_not_given_and_defaults_are_valid():
+    p = KsParams(0.5, 30, 0.7)
+    assert p.override() == p and p.override(gamma=7) == KsParams(0.5, 7, 0.7)
+    assert p.override(d_th=2.0, ratio=0.5) == KsParams(2.0, 30, 0.5)
+    assert all(v.validate() == v for v in KS_DEFAULTS.values())
+    assert (DEFAULT_PARAMS.d_th, DEFAULT_PARAMS.gamma, DEFAULT_PARAMS.ratio) == (0.2, 30, 0.7)  # the paper's
+    assert KS_DEFAULTS["cambridge"] == KsParams(1.5, 20, 0.7) and KS_DEFAULTS["nerf"].d_th == 1.0
+    assert issubclass(ParameterError, KsaprError) and issubclass(ParameterError, ValueError)
+
+
+# -- γ equality in the keyframe decision --------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    from ksapr.datasets import load_dataset
+    from ksapr.export.dbpack import PackOptions, pack_dataset
+    from ksapr.posefile import write_poses
+
+    root = make_7scenes(tmp_path_factory.mktemp("ds") / "lab", n=5)
+    d = tmp_path_factory.mktemp("db")
+    pack_dataset(load_dataset(root), d / "lab.ksdb", PackOptions(d_th=0.3, gamma=30, progress=False))
+    test = load_dataset(root, split="test").poses
+    write_poses(d / "gt.txt", test)
+    return root, d / "lab.ksdb", d / "gt.txt", test
+
+
+def test_matches_equal_to_gamma_is_a_keyframe_in_both_modes(lab):
+    from ksapr.runtime.selector import KeyframeSelector, Reason, SelectorOptions
+
+    root, db, gt, test = lab
+
+    def run(mode, gamma):
+        with KeyframeSelector(SelectorOptions(db, predictions=str(gt), mode=mode, gamma=gamma)) as sel:
+            return [sel.process_file(root / n, n) for n in test.names]
+
+    counts = [r.matches for r in run("paper", GAMMA_RANGE[1])]
+    verified = [k for k, c in enumerate(counts) if c]
+    assert len(verified) >= 2
+    for k in (verified[0], verified[-1]):  # two frames, each at its own count
+        g = counts[k]
+        for mode in ("paper", "fast"):
+            at, above = run(mode, g), run(mode, g + 1)
+            assert [r.matches for r in at] == counts
+            assert (at[k].keyframe, at[k].reason) == (True, Reason.KEYFRAME)  # matches == γ: kept
+            assert (above[k].keyframe, above[k].reason) == (False, Reason.FEW_MATCHES)  # γ − 1 = matches: not
+            assert [r.keyframe for r in at] == [c is not None and c >= g for c in counts]
+
+
+# -- γ calibration: strictly farther than d_th ----------------------------------------------------------
+def test_calibration_draws_only_pairs_strictly_farther_than_d_th():
+    from ksapr.export.dbpack import calibrate_gamma
+
+    rng = np.random.default_rng(0)
+    pos = np.array([[0.0, 0, 0], [0.5, 0, 0], [1.5, 0, 0]])  # 0–1 exactly d_th apart; 0–2, 1–2 farther
+    descs = [rng.integers(0, 200, (40, 128)).astype(np.uint8) for _ in range(3)]
+    descs[1][:30] = descs[0][:30]  # the d_th pair would have the largest count
+    cal = calibrate_gamma(pos, descs, d_th=0.5, ratio=0.7, max_pairs=10, seed=1)
+    assert sorted((i, j) for i, j, _ in cal.pair_counts) == [(0, 2), (1, 2)]
+    assert cal.suggested_gamma == cal.max == max(c for *_, c in cal.pair_counts) < 30
+    assert calibrate_gamma(pos, descs, d_th=0.5, ratio=0.7, max_pairs=1, seed=1).pairs == 1
+    none = calibrate_gamma(pos, descs, d_th=1.5, ratio=0.7)  # the farthest pair is exactly d_th apart
+    assert (none.pairs, none.suggested_gamma) == (0, None) and "d_th=1.5" in none.note
+
+
+# -- Unity pose conversion: the full matrix -------------------------------------------------------------
+ROTATIONS = [
+    (ax, ang) for ax in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 2, -2]) for ang in (0.0, 0.4, -1.2, math.pi / 2, math.pi)
+]
+
+
+@pytest.mark.parametrize("axes", ["opencv", "opengl"])
+def test_unity_conversion_full_matrix_every_axis(axes):
+    rs = [rodrigues(a, g) for a, g in ROTATIONS]
+    q = np.array([quat_wxyz(r) for r in rs])
+    t = np.arange(3 * len(rs), dtype=float).reshape(-1, 3) - 5
+    p, qu = dataset_to_unity(t, q, axes)
+    assert np.array_equal(p, t * [1, -1, 1])
+    for k, r in enumerate(rs):
+        ru = matrix_xyzw(qu[k])
+        assert np.allclose(ru, unity_expected(r, axes), atol=1e-12), (axes, ROTATIONS[k])
+        assert math.isclose(np.linalg.det(ru), 1.0, abs_tol=1e-12)  # a rotation: handedness handled in S·R·C
+        assert qu[k, 3] >= 0 and math.isclose(np.linalg.norm(qu[k]), 1.0, abs_tol=1e-12)
+    roll = rodrigues(rs[3][:, 2], math.pi) @ rs[3]  # a 180° roll about the viewing axis changes the result
+    assert not np.allclose(matrix_xyzw(dataset_to_unity(t[0], quat_wxyz(roll), axes)[1]), matrix_xyzw(qu[3]))
+    with pytest.raises(KsaprError, match="camera_axes"):
+        dataset_to_unity(t, q, "unity")
