@@ -1,0 +1,211 @@
+"""Mutation testing of the decision code with mutmut's mutation operators (``pip install -e .[mutation]``).
+
+Not part of the test run (it takes tens of minutes).  mutmut generates the mutants (its libcst
+operators: comparisons, arithmetic, constants, boolean operators, removed arguments, …); this script
+applies them one at a time to a private copy of the checkout and runs a targeted, fast test subset on
+each, in a forked child of a process that has already imported the heavy dependencies (numpy, OpenCV,
+onnxruntime, pytest), so a mutant costs about one pytest collection.  A mutant is killed when the
+subset fails (or times out).  Mutated error-message strings are not run (the wording of messages is not
+a decision); everything else in the listed functions is.
+
+    nice -n 10 python scripts/mutation.py [--only retrieval] [--json out.json] [--limit N]
+
+Known equivalent mutants (no test can tell them apart: same behaviour for every input) are listed in
+EQUIVALENT with one line of why; the score is killed / (mutants − equivalent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: (module file, functions mutated (top-level functions or methods), test subset).
+TARGETS = {
+    "retrieval": (
+        "ksapr/runtime/retrieval.py",
+        {"__post_init__", "retrieve_literal", "query", "_select", "_unit", "_check_db"},
+        ["tests/test_retrieval.py", "tests/test_properties.py::test_retrieval_equals_the_papers_loop", "-m", "not shared"],
+    ),
+    "matching": (
+        "ksapr/runtime/matching.py",
+        {"_empty", "_ratio", "mask", "count", "_train_side", "_block", "nearest_two_sq", "_fused", "_check_uint8_range",
+         "_scores"},
+        ["tests/test_matching.py", "tests/test_runtime.py::test_gemm_prepared_sides_and_sessions_stay_exact",
+         "tests/test_runtime.py::test_fused_kernel_exact_on_edges", "-k", "not capped"],
+    ),  # fmt: skip
+    "selector": (
+        "ksapr/runtime/selector.py",
+        {"_run", "_db_descriptors"},
+        ["tests/test_boundaries.py::test_matches_equal_to_gamma_is_a_keyframe_in_both_modes",
+         "tests/test_runtime.py::test_modes_agree", "tests/test_runtime.py::test_wrong_poses_rejected",
+         "tests/test_runtime.py::test_bad_frames_do_not_stop_the_loop"],
+    ),  # fmt: skip
+    "pose_conversion": (
+        "ksapr/unity_bridge/pose_conversion.py",
+        None,
+        ["tests/test_boundaries.py", "-k", "unity", "tests/test_properties.py::test_unity_conversion_against_matrices_and_back"],
+    ),
+    "params": ("ksapr/params.py", None, ["tests/test_boundaries.py", "-k", "bounds or override"]),
+    "calibration": (
+        "ksapr/export/dbpack.py",
+        {"calibrate_gamma"},
+        ["tests/test_boundaries.py::test_calibration_draws_only_pairs_strictly_farther_than_d_th",
+         "tests/test_database.py::test_calibrate_gamma_is_the_max_over_far_pairs_only"],
+    ),  # fmt: skip
+}
+
+#: (target, line, mutated code) → why no test can kill it.
+EQUIVALENT: dict[tuple[str, int, str], str] = {}
+
+
+@dataclass
+class Result:
+    target: str
+    line: int
+    original: str
+    mutated: str
+    killed: bool
+    seconds: float
+    equivalent: str = ""
+
+
+def _mutants(path: Path, functions):
+    import libcst as cst
+    from mutmut.mutation.file_mutation import create_mutations, deep_replace
+
+    code = path.read_text()
+    module, mutations, _, _ = create_mutations(str(path), code)
+    wrapper = cst.MetadataWrapper(module, unsafe_skip_copy=True)
+    pos = wrapper.resolve(cst.metadata.PositionProvider)
+    for m in mutations:
+        fn = m.contained_by_top_level_function
+        name = getattr(getattr(fn, "name", None), "value", None)
+        if functions is not None and name not in functions:
+            continue
+        if isinstance(m.original_node, (cst.SimpleString, cst.FormattedString, cst.ConcatenatedString)):
+            continue  # message wording
+        line = pos[m.original_node].start.line if m.original_node in pos else 0
+        new = deep_replace(module, m.original_node, m.mutated_node).code
+        yield line, module.code_for_node(m.original_node), module.code_for_node(m.mutated_node), new
+
+
+def _run_tests(copy: Path, args: list[str], timeout: float) -> bool:
+    """True when the test subset fails (the mutant is killed); a forked child runs pytest."""
+    pid = os.fork()
+    if pid == 0:  # child
+        try:
+            os.chdir(copy)
+            sys.path.insert(0, str(copy))
+            sys.path.insert(0, str(copy / "tests"))
+            import pytest
+
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, 1)
+            os.dup2(devnull, 2)
+            rc = pytest.main(["-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly", *args])
+            os._exit(0 if rc == 0 else 1)
+        except BaseException:
+            os._exit(1)
+    t0 = time.monotonic()
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status) != 0
+        if time.monotonic() - t0 > timeout:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            return True  # a hang is a detected change
+        time.sleep(0.05)
+
+
+def _copy_checkout(dst: Path) -> Path:
+    files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    for f in files:
+        (dst / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(REPO / f, dst / f)
+    for so in (REPO / "ksapr" / "runtime").glob("_nearest2*.so"):  # the built kernel
+        shutil.copy2(so, dst / "ksapr" / "runtime" / so.name)
+    return dst
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", action="append", choices=sorted(TARGETS), help="targets to run (default: all)")
+    ap.add_argument("--limit", type=int, default=0, help="at most N mutants per target (0: all)")
+    ap.add_argument("--timeout", type=float, default=120.0, help="seconds per mutant before it counts as killed")
+    ap.add_argument("--json", help="write every mutant's result here")
+    a = ap.parse_args(argv)
+    os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
+    import cv2  # noqa: F401  (imported once, before the forks)
+    import hypothesis  # noqa: F401
+    import numpy  # noqa: F401
+    import onnx  # noqa: F401
+    import onnxruntime  # noqa: F401
+    import pytest  # noqa: F401
+
+    results: list[Result] = []
+    with tempfile.TemporaryDirectory(prefix="ksapr-mutation-") as tmp:
+        copy = _copy_checkout(Path(tmp))
+        if _run_tests(copy, ["--co", "tests/test_boundaries.py"], 300):
+            print("the test subset does not even collect on the unmutated copy", file=sys.stderr)
+            return 2
+        for name in a.only or TARGETS:
+            rel, functions, tests = TARGETS[name]
+            src = copy / rel
+            original = src.read_text()
+            if _run_tests(copy, tests, a.timeout * 3):
+                print(f"{name}: the test subset fails on the unmutated code", file=sys.stderr)
+                return 2
+            muts = list(_mutants(src, functions))
+            if a.limit:
+                muts = muts[: a.limit]
+            for k, (line, old, new, code) in enumerate(muts):
+                src.write_text(code)
+                t0 = time.monotonic()
+                try:
+                    killed = _run_tests(copy, tests, a.timeout)
+                finally:
+                    src.write_text(original)
+                r = Result(name, line, old, new, killed, time.monotonic() - t0, EQUIVALENT.get((name, line, new), ""))
+                results.append(r)
+                tag = "killed" if killed else ("equivalent" if r.equivalent else "SURVIVED")
+                print(f"[{name} {k + 1}/{len(muts)}] {tag:10s} {rel}:{line}: {old[:60]!r} → {new[:60]!r}", flush=True)
+    print(summary(results))
+    if a.json:
+        Path(a.json).write_text(json.dumps([r.__dict__ for r in results], indent=1) + "\n")
+    return 0
+
+
+def summary(results: list[Result]) -> str:
+    lines = ["| target | mutants | killed | equivalent | survived | score |", "|---|---|---|---|---|---|"]
+    for name in dict.fromkeys(r.target for r in results):
+        rs = [r for r in results if r.target == name]
+        k = sum(r.killed for r in rs)
+        e = sum(bool(r.equivalent) and not r.killed for r in rs)
+        s = len(rs) - k - e
+        lines.append(f"| {name} | {len(rs)} | {k} | {e} | {s} | {100 * k / max(1, len(rs) - e):.1f} % |")
+    k = sum(r.killed for r in results)
+    e = sum(bool(r.equivalent) and not r.killed for r in results)
+    lines.append(f"| **all** | {len(results)} | {k} | {e} | {len(results) - k - e} | "
+                 f"{100 * k / max(1, len(results) - e):.1f} % |")  # fmt: skip
+    lines += ["", "Survivors:"] + [
+        f"- {r.target} line {r.line}: `{r.original}` → `{r.mutated}`" + (f" — equivalent: {r.equivalent}" if r.equivalent else "")
+        for r in results
+        if not r.killed
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
