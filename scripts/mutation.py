@@ -34,35 +34,67 @@ REPO = Path(__file__).resolve().parents[1]
 TARGETS = {
     "retrieval": (
         "ksapr/runtime/retrieval.py",
-        {"__post_init__", "retrieve_literal", "query", "_select", "_unit", "_check_db"},
-        ["tests/test_retrieval.py", "tests/test_properties.py::test_retrieval_equals_the_papers_loop", "-m", "not shared"],
+        {"__post_init__", "retrieve_literal", "query", "_select", "_unit"},
+        [
+            "tests/test_properties.py::test_retrieval_equals_the_papers_loop",
+            "tests/test_retrieval.py",
+            "-m",
+            "not shared",
+            "-k",
+            "not 50.0",
+        ],
     ),
     "matching": (
         "ksapr/runtime/matching.py",
-        {"_empty", "_ratio", "mask", "count", "_train_side", "_block", "nearest_two_sq", "_fused", "_check_uint8_range",
-         "_scores"},
-        ["tests/test_matching.py", "tests/test_runtime.py::test_gemm_prepared_sides_and_sessions_stay_exact",
-         "tests/test_runtime.py::test_fused_kernel_exact_on_edges", "-k", "not capped"],
-    ),  # fmt: skip
+        {
+            "_empty",
+            "_ratio",
+            "mask",
+            "count",
+            "_train_side",
+            "_block",
+            "nearest_two_sq",
+            "_fused",
+            "_check_uint8_range",
+            "_scores",
+        },
+        [
+            "tests/test_matching.py",
+            "tests/test_properties.py::test_gemm_ratio_test_equals_bfmatcher",
+            "tests/test_runtime.py::test_gemm_prepared_sides_and_sessions_stay_exact",
+            "tests/test_runtime.py::test_fused_kernel_exact_on_edges",
+            "-k",
+            "not capped",
+        ],
+    ),
     "selector": (
         "ksapr/runtime/selector.py",
         {"_run", "_db_descriptors"},
-        ["tests/test_boundaries.py::test_matches_equal_to_gamma_is_a_keyframe_in_both_modes",
-         "tests/test_runtime.py::test_modes_agree", "tests/test_runtime.py::test_wrong_poses_rejected",
-         "tests/test_runtime.py::test_bad_frames_do_not_stop_the_loop"],
-    ),  # fmt: skip
+        [
+            "tests/test_boundaries.py::test_matches_equal_to_gamma_is_a_keyframe_in_both_modes",
+            "tests/test_runtime.py::test_wrong_poses_rejected",
+            "tests/test_runtime.py::test_bad_frames_do_not_stop_the_loop",
+        ],
+    ),
     "pose_conversion": (
         "ksapr/unity_bridge/pose_conversion.py",
         None,
-        ["tests/test_boundaries.py", "-k", "unity", "tests/test_properties.py::test_unity_conversion_against_matrices_and_back"],
+        [
+            "tests/test_boundaries.py",
+            "-k",
+            "unity",
+            "tests/test_properties.py::test_unity_conversion_against_matrices_and_back",
+        ],
     ),
     "params": ("ksapr/params.py", None, ["tests/test_boundaries.py", "-k", "bounds or override"]),
     "calibration": (
         "ksapr/export/dbpack.py",
         {"calibrate_gamma"},
-        ["tests/test_boundaries.py::test_calibration_draws_only_pairs_strictly_farther_than_d_th",
-         "tests/test_database.py::test_calibrate_gamma_is_the_max_over_far_pairs_only"],
-    ),  # fmt: skip
+        [
+            "tests/test_boundaries.py::test_calibration_draws_only_pairs_strictly_farther_than_d_th",
+            "tests/test_database.py::test_calibrate_gamma_is_the_max_over_far_pairs_only",
+        ],
+    ),
 }
 
 #: (target, line, mutated code) → why no test can kill it.
@@ -200,7 +232,8 @@ def summary(results: list[Result]) -> str:
     lines.append(f"| **all** | {len(results)} | {k} | {e} | {len(results) - k - e} | "
                  f"{100 * k / max(1, len(results) - e):.1f} % |")  # fmt: skip
     lines += ["", "Survivors:"] + [
-        f"- {r.target} line {r.line}: `{r.original}` → `{r.mutated}`" + (f" — equivalent: {r.equivalent}" if r.equivalent else "")
+        f"- {r.target} line {r.line}: `{r.original}` → `{r.mutated}`"
+        + (f" — equivalent: {r.equivalent}" if r.equivalent else "")
         for r in results
         if not r.killed
     ]

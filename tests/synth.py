@@ -118,6 +118,25 @@ def rows_with_sq_norms(sq_norms, dim: int = 128, seed: int = 0) -> np.ndarray:
     return out
 
 
+def bf_ratio_rule(b2, s2, ratio) -> bool:
+    """BFMatcher's decision from exact squared distances: float32 sqrt, compared in double."""
+    return float(np.sqrt(np.float32(b2))) < ratio * float(np.sqrt(np.float32(s2)))
+
+
+def ratio_boundary_cases() -> list[tuple[float, int, int]]:
+    """(ratio, best², second²): exact ties best = ratio · second, and pairs whose decision depends on
+    computing the square roots in float32 (as OpenCV does) rather than in double."""
+    cases = [(0.5, 1, 4), (0.5, 4, 16), (0.75, 9, 16), (0.75, 36, 64), (0.8, 16, 25), (0.7, 49, 100), (1.0, 7, 7)]
+    cases += [(r, b + 1, s) for r, b, s in cases[:6]] + [(r, b - 1, s) for r, b, s in cases[:6] if b > 1]
+    s2 = np.arange(1000, 400_000, 7, dtype=np.int64)
+    for ratio in (0.7, 0.8):
+        b2 = np.rint((ratio * np.sqrt(s2)) ** 2).astype(np.int64)
+        f32 = np.sqrt(b2.astype(np.float32)).astype(np.float64) < ratio * np.sqrt(s2.astype(np.float32))
+        f64 = np.sqrt(b2.astype(np.float64)) < ratio * np.sqrt(s2.astype(np.float64))
+        cases += [(ratio, int(b2[i]), int(s2[i])) for i in np.flatnonzero(f32 != f64)[:6]]
+    return cases
+
+
 def rodrigues(axis, angle) -> np.ndarray:
     """Rotation matrix about ``axis`` by ``angle`` (Rodrigues), written independently of ksapr.pose."""
     a = np.asarray(axis, float) / np.linalg.norm(axis)

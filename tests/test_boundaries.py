@@ -58,6 +58,7 @@ def test_override_keeps_what_is_not_given_and_defaults_are_valid():
     assert p.override() == p and p.override(gamma=7) == KsParams(0.5, 7, 0.7)
     assert p.override(d_th=2.0, ratio=0.5) == KsParams(2.0, 30, 0.5)
     assert all(v.validate() == v for v in KS_DEFAULTS.values())
+    assert (D_TH_RANGE, GAMMA_RANGE, RATIO_RANGE) == ((1e-6, 1e6), (1, 1_000_000), (0.0, 1.0))  # documented
     assert (DEFAULT_PARAMS.d_th, DEFAULT_PARAMS.gamma, DEFAULT_PARAMS.ratio) == (0.2, 30, 0.7)  # the paper's
     assert KS_DEFAULTS["cambridge"] == KsParams(1.5, 20, 0.7) and KS_DEFAULTS["nerf"].d_th == 1.0
     assert issubclass(ParameterError, KsaprError) and issubclass(ParameterError, ValueError)

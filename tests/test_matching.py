@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synth import rows_with_sq_norms
+from synth import bf_ratio_rule, ratio_boundary_cases, rows_with_sq_norms
 
 from ksapr.errors import KsaprError
 from ksapr.runtime.matching import BFMatcher, GemmMatcher, fused_kernel_status
@@ -15,11 +15,6 @@ BACKENDS = ["ort", "numpy"] + (["fused"] if fused_kernel_status() == "available"
 
 def _matchers():
     return [GemmMatcher(1, b) for b in BACKENDS]
-
-
-def _f32_rule(b2, s2, ratio) -> bool:
-    """BFMatcher's decision from exact squared distances: float32 sqrt, compared in double."""
-    return float(np.sqrt(np.float32(b2))) < ratio * float(np.sqrt(np.float32(s2)))
 
 
 def test_one_matcher_two_databases_with_equal_shapes():
@@ -58,29 +53,15 @@ def test_zero_distance_duplicates_are_rejected_as_bfmatcher_does():
             assert np.array_equal(g.mask(q, t, ratio, key=("dup", ratio)), want), (g.backend, ratio)
 
 
-def _boundary_cases() -> list[tuple[float, int, int]]:
-    """(ratio, best², second²): exact ties best = ratio · second, and pairs whose decision depends on
-    computing the square roots in float32 (as OpenCV does) rather than in double."""
-    cases = [(0.5, 1, 4), (0.5, 4, 16), (0.75, 9, 16), (0.75, 36, 64), (0.8, 16, 25), (0.7, 49, 100), (1.0, 7, 7)]
-    cases += [(r, b + 1, s) for r, b, s in cases[:6]] + [(r, b - 1, s) for r, b, s in cases[:6] if b > 1]
-    s2 = np.arange(1000, 400_000, 7, dtype=np.int64)
-    for ratio in (0.7, 0.8):
-        b2 = np.rint((ratio * np.sqrt(s2)) ** 2).astype(np.int64)
-        f32 = np.sqrt(b2.astype(np.float32)).astype(np.float64) < ratio * np.sqrt(s2.astype(np.float32))
-        f64 = np.sqrt(b2.astype(np.float64)) < ratio * np.sqrt(s2.astype(np.float64))
-        cases += [(ratio, int(b2[i]), int(s2[i])) for i in np.flatnonzero(f32 != f64)[:6]]
-    return cases
-
-
 def test_exact_ratio_ties_and_float32_boundaries_match_bfmatcher():
-    cases = _boundary_cases()
-    assert sum(_f32_rule(b, s, r) != (np.sqrt(b) < r * np.sqrt(s)) for r, b, s in cases) >= 10  # float32 decides
-    assert any(not _f32_rule(b, s, r) for r, b, s in cases[:7])  # exact equality is not a good match
+    cases = ratio_boundary_cases()
+    assert sum(bf_ratio_rule(b, s, r) != (np.sqrt(b) < r * np.sqrt(s)) for r, b, s in cases) >= 10  # float32 decides
+    assert any(not bf_ratio_rule(b, s, r) for r, b, s in cases[:7])  # exact equality is not a good match
     zero = np.zeros((1, 128), np.uint8)
     bf, gms = BFMatcher(), _matchers()
     for r, b2, s2 in cases:
         t = rows_with_sq_norms([s2, b2, s2 + 5000])  # a zero query: distances are the norms
-        want = _f32_rule(b2, s2, r)
+        want = bf_ratio_rule(b2, s2, r)
         assert bool(bf.mask(zero, t, r)[0]) is want, (r, b2, s2)
         for g in gms:
             d1, d2 = g.nearest_two_sq(zero, t)

@@ -1,0 +1,124 @@
+// Test driver: the bundle's C# (KsAprPipeline, PoseConversion) at its boundaries, through their public
+// methods only; tests/test_csharp_boundaries.py compares every output with the Python reference.
+//   mono KsAprBoundaries.exe convert POSES AXES             POSES: "x y z qw qx qy qz" per line → JSON
+//   mono KsAprBoundaries.exe preprocess DB RULE H W SHORT RESIZE CROP OUT IMAGE...
+//        writes OUT/<k>.apr.f32 (AprInput, CHW) and OUT/<k>.feat.u8 (FeatureImage) per image
+//   mono KsAprBoundaries.exe verify DB MANIFEST MODE FRAMES IMAGE_ROOT
+//        FRAMES: "name gamma x y z qw qx qy qz" per line → one JSON line per frame
+//   mono KsAprBoundaries.exe match DB CASES                 CASES: "ratio n m dim file.u8" per line
+//        (n query rows then m train rows, uint8) → the good-match count per line
+using System;
+using System.Globalization;
+using System.IO;
+using System.Linq;
+using System.Text;
+using KsApr;
+using OpenCVForUnity.CoreModule;
+using OpenCVForUnity.ImgcodecsModule;
+
+static class KsAprBoundaries
+{
+    static readonly CultureInfo Inv = CultureInfo.InvariantCulture;
+    static string D(double v) { return v.ToString("R", Inv); }
+    static double[] Nums(string[] s, int from) { return s.Skip(from).Select(x => double.Parse(x, Inv)).ToArray(); }
+    static string[] Lines(string path) { return File.ReadAllLines(path).Where(l => l.Trim().Length > 0).ToArray(); }
+
+    static KsAprDatabase Db(string path) { return KsAprDatabase.Load(File.ReadAllBytes(path)); }
+
+    static int Main(string[] a)
+    {
+        switch (a[0])
+        {
+            case "convert": return Convert(a);
+            case "preprocess": return Preprocess(a);
+            case "verify": return Verify(a);
+            case "match": return Match(a);
+        }
+        Console.Error.WriteLine("unknown command " + a[0]);
+        return 2;
+    }
+
+    static int Convert(string[] a)
+    {
+        var rows = Lines(a[1]).Select(l =>
+        {
+            double[] v = Nums(l.Split(' '), 0);
+            PoseConversion.DatasetToUnity(new[] { v[0], v[1], v[2] }, new[] { v[3], v[4], v[5], v[6] }, a[2], out double[] p, out double[] r);
+            return "[[" + string.Join(",", p.Select(D)) + "],[" + string.Join(",", r.Select(D)) + "]]";
+        });
+        Console.WriteLine("[" + string.Join(",", rows) + "]");
+        return 0;
+    }
+
+    static int Preprocess(string[] a)
+    {
+        var cfg = new KsAprConfig
+        {
+            Rule = a[2], InputH = int.Parse(a[3]), InputW = int.Parse(a[4]), ShortSide = int.Parse(a[5]),
+            FeatResize = int.Parse(a[6]), FeatCrop = int.Parse(a[7]), ColorOrder = "RGB", DTh = 1, Gamma = 1, Ratio = 0.7
+        };
+        using (var p = new KsAprPipeline(Db(a[1]), cfg, "paper"))
+            for (int k = 9; k < a.Length; k++)
+            {
+                Mat frame = Imgcodecs.imread(a[k], Imgcodecs.IMREAD_COLOR);
+                float[] x = p.AprInput(frame, false);
+                var bytes = new byte[4 * x.Length];
+                Buffer.BlockCopy(x, 0, bytes, 0, bytes.Length);
+                File.WriteAllBytes(Path.Combine(a[8], (k - 9) + ".apr.f32"), bytes);
+                Mat f = p.FeatureImage(frame, false);
+                var px = new byte[f.rows() * f.cols()];
+                f.get(0, 0, px);
+                File.WriteAllBytes(Path.Combine(a[8], (k - 9) + ".feat.u8"), px);
+                f.Dispose();
+                frame.Dispose();
+            }
+        return 0;
+    }
+
+    static int Verify(string[] a)
+    {
+        var db = Db(a[1]);
+        var cfg = KsAprConfig.FromBundle(db, File.ReadAllText(a[2]));
+        using (var p = new KsAprPipeline(db, cfg, a[3]))
+            foreach (string line in Lines(a[4]))
+            {
+                string[] s = line.Split(' ');
+                cfg.Gamma = int.Parse(s[1]);  // the threshold under test, per frame
+                Mat frame = Imgcodecs.imread(Path.Combine(a[5], s[0]), Imgcodecs.IMREAD_COLOR);
+                FrameResult r = p.Verify(s[0], Nums(s, 2), () => p.FeatureImage(frame, false), null);
+                frame.Dispose();
+                Console.WriteLine("{\"name\":\"" + r.Name + "\",\"gamma\":" + cfg.Gamma + ",\"keyframe\":" + (r.Keyframe ? "true" : "false")
+                    + ",\"reason\":\"" + r.Reason + "\",\"matches\":" + r.Matches + ",\"db_index\":" + r.DbIndex + "}");
+            }
+        return 0;
+    }
+
+    static Mat Rows(byte[] data, int offset, int rows, int dim)
+    {
+        var u8 = new Mat(rows, dim, CvType.CV_8UC1);
+        u8.put(0, 0, data.Skip(offset).Take(rows * dim).ToArray());
+        var f = new Mat();
+        u8.convertTo(f, CvType.CV_32F);  // as DbDescriptors: stored uint8 descriptors as CV_32F
+        u8.Dispose();
+        return f;
+    }
+
+    static int Match(string[] a)
+    {
+        var cfg = new KsAprConfig { Rule = "resize", InputH = 8, InputW = 8, FeatResize = 16, FeatCrop = 16, DTh = 1, Gamma = 1 };
+        var sb = new StringBuilder("[");
+        using (var p = new KsAprPipeline(Db(a[1]), cfg, "paper"))
+            foreach (string line in Lines(a[2]))
+            {
+                string[] s = line.Split(' ');
+                cfg.Ratio = double.Parse(s[0], Inv);
+                int n = int.Parse(s[1]), m = int.Parse(s[2]), dim = int.Parse(s[3]);
+                byte[] data = File.ReadAllBytes(s[4]);
+                using (Mat q = Rows(data, 0, n, dim))
+                using (Mat t = Rows(data, n * dim, m, dim))
+                    sb.Append((sb.Length > 1 ? "," : "") + p.GoodMatches(q, t));
+            }
+        Console.WriteLine(sb.Append("]").ToString());
+        return 0;
+    }
+}
