@@ -65,8 +65,16 @@ def test_bench_figures_recomputed_from_per_frame_timings(setup, monkeypatch):
     monkeypatch.setattr(bench, "timing_stats", spy_timing)
     monkeypatch.setattr(bench, "interleaved_ms", spy_interleaved)
     rep = bench.run_bench(
-        bench.BenchOptions(str(db), str(model), pred, str(root), frames=4, warmup=1, progress=False,
-                           thread_splits={"fast": (1, 1, "overlap")})  # fmt: skip
+        bench.BenchOptions(
+            str(db),
+            str(model),
+            pred,
+            str(root),
+            frames=4,
+            warmup=1,
+            progress=False,
+            thread_splits={"fast": (1, 1, "overlap")},
+        )
     )
     paper, fast = seen["modes"][:2]
     assert [r.name for r in paper] == [r.name for r in fast] and len(fast) == 4

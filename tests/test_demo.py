@@ -70,3 +70,49 @@ def test_two_quick_runs_are_identical(runs):
     _, a, b = runs
     for k in ("all", "kept", "per_test_sequence", "gamma"):
         assert a[k] == b[k], k
+
+
+def _check_changed_and_sweep(out, s):
+    """The "changed" sequence's figures and the γ sweep, recomputed from the run's own per-frame results
+    (results_fast.jsonl) and ground truth (test_gt.txt)."""
+    import numpy as np
+
+    from ksapr.posefile import read_poses
+
+    rs = [json.loads(ln) for ln in (out / "results_fast.jsonl").read_text().splitlines()]
+    gt = read_poses(out / "test_gt.txt")
+    idx = gt.index()
+
+    def err(r):
+        return float(np.linalg.norm(np.asarray(r["t"]) - gt.t[idx[r["name"]]]))
+
+    def med(sel):
+        return pytest.approx(float(np.median([err(r) for r in sel])), rel=1e-6) if sel else None
+
+    per = s["per_test_sequence"]
+    for q, v in per.items():
+        mine = [r for r in rs if r["name"].startswith(q + "/")]
+        kept = [r for r in mine if r["keyframe"]]
+        assert (v["frames"], v["keyframes"]) == (len(mine), len(kept)), q
+        posed = [r for r in mine if r["t"]]
+        assert v["median_t_all"] == med(posed) and v["median_t_kept"] == med(kept), q
+    ch = per["seq-06"]
+    assert ch["role"] == "changed" and 0 < ch["keyframes"] < ch["frames"]  # kept where the change is small
+    assert ch["keyframes"] / ch["frames"] > per["seq-05"]["keyframes"] / per["seq-05"]["frames"]  # unlike leaving
+    cal = s["calibration"]
+    sweep = s["gamma_sweep"]
+    assert [g["gamma"] for g in sweep] == ["calibrated (max)", "p99", "p90", "p50"]
+    assert [g["value"] for g in sweep] == [s["gamma"], cal["p99"], cal["p90"], cal["p50"]]
+    for g in sweep:
+        keep = [r for r in rs if r["matches"] is not None and r["matches"] >= g["value"]]
+        assert g["keyframe_ratio"] == len(keep) / len(rs), g
+        assert g["median_t"] == med(keep), g
+    assert sweep[0]["keyframe_ratio"] == s["keyframe_ratio"]  # γ = the calibrated maximum is the run's γ
+    ratios = [g["keyframe_ratio"] for g in sweep]
+    assert ratios == sorted(ratios) and ratios[-1] > ratios[0]  # a lower γ keeps more
+
+
+@pytest.mark.slow
+def test_demo_changed_sequence_and_gamma_sweep(runs):
+    out, s, _ = runs
+    _check_changed_and_sweep(out, s)
