@@ -127,9 +127,25 @@ def _mutants(path: Path, functions):
             continue
         if isinstance(m.original_node, (cst.SimpleString, cst.FormattedString, cst.ConcatenatedString)):
             continue  # message wording
+        if _is_error_message(m.original_node, m.mutated_node):
+            continue  # an exception built with another message: the same typed error
         line = pos[m.original_node].start.line if m.original_node in pos else 0
         new = deep_replace(module, m.original_node, m.mutated_node).code
         yield line, module.code_for_node(m.original_node), module.code_for_node(m.mutated_node), new
+
+
+def _is_error_message(old, new) -> bool:
+    import libcst as cst
+
+    def callee(n):
+        return (
+            getattr(n.func, "value", getattr(getattr(n.func, "attr", None), "value", ""))
+            if isinstance(n, cst.Call)
+            else ""
+        )
+
+    name = callee(old)
+    return name.endswith(("Error", "Exception")) and callee(new) == name
 
 
 def _run_tests(copy: Path, args: list[str], timeout: float) -> bool:
@@ -177,6 +193,7 @@ def main(argv=None) -> int:
     ap.add_argument("--limit", type=int, default=0, help="at most N mutants per target (0: all)")
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds per mutant before it counts as killed")
     ap.add_argument("--json", help="write every mutant's result here")
+    ap.add_argument("--rerun", help="a previous --json: run only the mutants it did not kill (survivors)")
     a = ap.parse_args(argv)
     os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
     import cv2  # noqa: F401  (imported once, before the forks)
@@ -186,6 +203,7 @@ def main(argv=None) -> int:
     import onnxruntime  # noqa: F401
     import pytest  # noqa: F401
 
+    prev = json.loads(Path(a.rerun).read_text()) if a.rerun else []
     results: list[Result] = []
     with tempfile.TemporaryDirectory(prefix="ksapr-mutation-") as tmp:
         copy = _copy_checkout(Path(tmp))
@@ -200,6 +218,11 @@ def main(argv=None) -> int:
                 print(f"{name}: the test subset fails on the unmutated code", file=sys.stderr)
                 return 2
             muts = list(_mutants(src, functions))
+            if a.rerun:
+                alive = {
+                    (r["line"], r["original"], r["mutated"]) for r in prev if r["target"] == name and not r["killed"]
+                }
+                muts = [m for m in muts if m[:3] in alive]
             if a.limit:
                 muts = muts[: a.limit]
             for k, (line, old, new, code) in enumerate(muts):

@@ -139,3 +139,17 @@ def test_unity_conversion_full_matrix_every_axis(axes):
     assert not np.allclose(matrix_xyzw(dataset_to_unity(t[0], quat_wxyz(roll), axes)[1]), matrix_xyzw(qu[3]))
     with pytest.raises(KsaprError, match="camera_axes"):
         dataset_to_unity(t, q, "unity")
+
+
+def test_retrieval_options_at_their_edges():
+    from ksapr.errors import PoseError
+    from ksapr.runtime.retrieval import RetrievalOptions, retrieve_literal
+
+    assert RetrievalOptions(math.ulp(0.0)).d_th > 0 and RetrievalOptions(1e300, "sign_invariant")
+    for bad in (0.0, -1e-9, math.inf, math.nan, "1"):
+        with pytest.raises(PoseError, match="d_th"):
+            RetrievalOptions(bad)
+    with pytest.raises(PoseError, match="quat_distance"):
+        retrieve_literal(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [0, 0, 0], [1, 0, 0, 0], 1.0, "cosine")
+    with pytest.raises(PoseError, match="d_th"):
+        retrieve_literal(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [0, 0, 0], [1, 0, 0, 0], 0.0)

@@ -114,3 +114,88 @@ def test_capped_fox_database_paper_equals_fast_frame_by_frame(shared_data, tmp_p
         dbs[s].close()
         assert [(r.name, r.db_index, r.matches) for r in got[s]] == [(r.name, r.db_index, r.matches) for r in paper[s]]
         assert all(r.matches is not None and r.matches > 0 for r in got[s])
+
+
+def test_small_and_odd_inputs_match_bfmatcher():
+    """No query rows, fewer than two database rows, exactly two; integer (not uint8) descriptors in
+    0..255: every backend agrees with BFMatcher, returns a bool mask and integer squared distances."""
+    rng = np.random.default_rng(6)
+    q = rng.integers(0, 200, (30, 128)).astype(np.uint8)
+    t = q[:3].copy()
+    t[2] = rng.integers(0, 200, 128)
+    bf = BFMatcher()
+    for train in (t[:0], t[:1], t[:2], t[1:3], t):
+        for query in (q[:0], q):
+            want = bf.mask(query, train, 0.9)
+            assert want.dtype == bool and len(want) == len(query)
+            for g in _matchers():
+                got = g.mask(query, train, 0.9)
+                assert got.dtype == bool and np.array_equal(got, want), (g.backend, len(query), len(train))
+    assert bf.mask(q, t[:2], 0.9).sum() > 0  # two database rows are enough for the ratio test
+    wide = q.astype(np.int64), t.astype(np.int64)  # integer-valued, not uint8
+    for g in _matchers():
+        assert np.array_equal(g.mask(*wide, 0.8, key=("wide", g.backend)), bf.mask(q, t, 0.8)), g.backend
+        d1, d2 = g.nearest_two_sq(q, t, ("int", g.backend))
+        assert d1.dtype.kind == "i" and d2.dtype.kind == "i", g.backend
+
+
+def test_each_backend_runs_its_own_path(monkeypatch):
+    """``fused`` runs the C kernel (keyed or not), ``numpy`` never builds an onnxruntime session, ``ort``
+    gets a packed session from a key's second use on."""
+    import ksapr.runtime.matching as matching
+
+    rng = np.random.default_rng(8)
+    q, t = (rng.integers(0, 200, (n, 128)).astype(np.uint8) for n in (20, 40))
+    sessions = []
+    real = GemmMatcher._new_session
+    monkeypatch.setattr(GemmMatcher, "_new_session", lambda self, side=None: sessions.append(side) or real(self, side))
+    GemmMatcher(1, "numpy").count(q, t, 0.7, key=("n", 0))
+    GemmMatcher(1, "numpy").count(q, t, 0.7)
+    assert sessions == []
+    g = GemmMatcher(1, "ort")
+    g.count(q, t, 0.7, key=("o", 0))
+    assert sessions == [None]  # the shared session (B as an input)
+    g.count(q, t, 0.7, key=("o", 0))
+    assert len(sessions) == 2 and sessions[1] is not None  # the second use: B packed as a constant
+    if "fused" in BACKENDS:
+        calls = []
+        kernel = matching._nearest2.nearest2
+        monkeypatch.setattr(matching, "_nearest2", type("K", (), {"nearest2": staticmethod(
+            lambda *a: calls.append(1) or kernel(*a)), "available": staticmethod(lambda: True)}))  # fmt: skip
+        f = GemmMatcher(1, "fused")
+        f.count(q, t, 0.7)
+        f.count(q, t, 0.7, key=("f", 0))
+        assert len(calls) == 2
+
+
+def test_prepared_and_session_lru_under_pressure():
+    """More keys than prepared sides and sessions: answers stay exact, nothing stale is evicted, and the
+    one session kept belongs to the most recently used key."""
+    rng = np.random.default_rng(9)
+    q = rng.integers(0, 200, (60, 128)).astype(np.uint8)
+    trains = [rng.integers(0, 200, (50 + 10 * k, 128)).astype(np.uint8) for k in range(4)]
+    bf = BFMatcher()
+    want = [bf.mask(q, t, 0.8) for t in trains]
+    g = GemmMatcher(1, "ort", sessions=1, prepared=2)
+    for _ in range(3):
+        for k, t in enumerate(trains):
+            for _ in range(2):
+                assert np.array_equal(g.mask(q, t, 0.8, key=("lru", k)), want[k])
+            assert list(g._prepared)[-1] == ("lru", k) and g._prepared[("lru", k)].session is not None
+            assert set(g._live) <= set(g._prepared) and len(g._live) == 1
+    with pytest.raises(KsaprError, match="named a 80×128 train set and now a 50×128 one"):
+        g.mask(q, trains[0], 0.8, key=("lru", 3))
+
+
+def test_query_blocks_with_a_remainder_match_bfmatcher():
+    """More query rows than one cache-sized block (ort and numpy backends split them; 3 × 700 rows
+    against 500 database descriptors: blocks of 524 and a remainder)."""
+    rng = np.random.default_rng(10)
+    t = rng.integers(0, 160, (500, 128)).astype(np.uint8)
+    q = rng.integers(0, 160, (2100, 128)).astype(np.uint8)
+    q[::2] = np.clip(t[rng.integers(0, 500, 1050)].astype(int) + rng.integers(-6, 7, (1050, 128)), 0, 255)
+    want = BFMatcher().mask(q, t, 0.8)
+    assert 0 < want.sum() < len(q)
+    for b in ("ort", "numpy"):
+        got = GemmMatcher(1, b).mask(q, t, 0.8, key=("blocks", b))
+        assert got.shape == want.shape and np.array_equal(got, want), b

@@ -49,6 +49,44 @@ def test_retrieval_equals_the_papers_loop(seed, n, m, d_th, sign):
     assert [r.query(t[i], qq[i]) for i in range(m)] == want
 
 
+def _reference(p, q, t, qq, d_th, sign) -> int:
+    """Algorithm 1 written independently (numpy norms; scale first so huge or tiny components survive)."""
+    qq = np.asarray(qq, float) / np.abs(qq).max()
+    qn = qq / np.linalg.norm(qq)
+    cand = np.flatnonzero(np.linalg.norm(p - np.asarray(t), axis=1) <= d_th) if len(p) else []
+    if len(cand) == 0:
+        return -1
+    d = np.linalg.norm(q[cand] - qn, axis=1)
+    if sign == "sign_invariant":
+        d = np.minimum(d, np.linalg.norm(q[cand] + qn, axis=1))
+    return int(cand[np.flatnonzero(d == d.min())[-1]])  # the paper's "≤": the last of equal minima
+
+
+@FAST
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 30),
+    scale=st.sampled_from([1.0, 2.5, 1e-3, 1e-160, 1e160]),
+    sign=st.sampled_from(["euclidean", "sign_invariant"]),
+)
+def test_retrieval_against_an_independent_reference(seed, n, scale, sign):
+    """Unnormalised APR quaternions at any scale (1e±160 take the rescaling path) retrieve what the
+    independent reference retrieves, in the literal loop, the single query and the batch."""
+    rng = _seeded(seed)
+    d_th = 1.0
+    p = rng.integers(-2, 3, (n, 3)) * 0.5
+    pool = rng.normal(size=(3, 4))
+    pool /= np.linalg.norm(pool, axis=1, keepdims=True)
+    q = pool[rng.integers(0, 3, n)]
+    t = rng.integers(-2, 3, (6, 3)) * 0.5
+    qq = (pool[rng.integers(0, 3, 6)] + rng.normal(size=(6, 4)) * 0.3) * scale
+    want = [_reference(p, q, t[i], qq[i], d_th, sign) for i in range(6)]
+    r = PoseRetriever(p, q, RetrievalOptions(d_th, sign))
+    assert [retrieve_literal(p, q, t[i], qq[i], d_th, sign) for i in range(6)] == want
+    assert [r.query(t[i], qq[i]) for i in range(6)] == want
+    assert r.query_batch(t, qq).tolist() == want
+
+
 # -- matching and the ratio test -------------------------------------------------------------------------
 @FAST
 @given(
