@@ -199,3 +199,22 @@ def test_query_blocks_with_a_remainder_match_bfmatcher():
     for b in ("ort", "numpy"):
         got = GemmMatcher(1, b).mask(q, t, 0.8, key=("blocks", b))
         assert got.shape == want.shape and np.array_equal(got, want), b
+
+
+def test_gemm_refuses_what_it_cannot_match_exactly():
+    """Descriptor values outside 0..255 or not integral, in either array, and arrays that are not N×D /
+    M×D of one width: a typed error naming what to do; integral floats in range are matched."""
+    rng = np.random.default_rng(11)
+    q, t = (rng.integers(0, 200, (n, 128)).astype(np.uint8) for n in (10, 12))
+    g = GemmMatcher(1, "numpy")
+    for bad in (-1.0, 256.0, 0.5):
+        for which in (0, 1):
+            arrs = [q.astype(np.float64), t.astype(np.float64)]
+            arrs[which][0, 0] = bad
+            with pytest.raises(KsaprError, match="integer descriptors in 0..255"):
+                g.mask(*arrs, 0.7)
+    assert np.array_equal(g.mask(q.astype(np.float32), t.astype(np.float64), 0.7), BFMatcher().mask(q, t, 0.7))
+    with pytest.raises(KsaprError, match=r"got \(128,\) and \(12, 128\)"):
+        g.mask(q[0], t, 0.7)
+    with pytest.raises(KsaprError, match=r"got \(10, 128\) and \(128,\)"):
+        g.mask(q, t[0], 0.7)
