@@ -37,6 +37,8 @@ TARGETS = {
         {"__post_init__", "retrieve_literal", "query", "_select", "_unit"},
         [
             "tests/test_properties.py::test_retrieval_equals_the_papers_loop",
+            "tests/test_properties.py::test_retrieval_against_an_independent_reference",
+            "tests/test_boundaries.py::test_retrieval_options_at_their_edges",
             "tests/test_retrieval.py",
             "-m",
             "not shared",
@@ -72,6 +74,7 @@ TARGETS = {
         {"_run", "_db_descriptors"},
         [
             "tests/test_boundaries.py::test_matches_equal_to_gamma_is_a_keyframe_in_both_modes",
+            "tests/test_boundaries.py::test_smallest_frame_the_selector_takes",
             "tests/test_runtime.py::test_wrong_poses_rejected",
             "tests/test_runtime.py::test_bad_frames_do_not_stop_the_loop",
         ],

@@ -153,3 +153,17 @@ def test_retrieval_options_at_their_edges():
         retrieve_literal(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [0, 0, 0], [1, 0, 0, 0], 1.0, "cosine")
     with pytest.raises(PoseError, match="d_th"):
         retrieve_literal(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [0, 0, 0], [1, 0, 0, 0], 0.0)
+
+
+def test_smallest_frame_the_selector_takes(lab):
+    """8 × 8 is the smallest frame verified; one row or column less is a bad image (no traceback)."""
+    from ksapr.runtime.selector import KeyframeSelector, Reason, SelectorOptions
+
+    _, db, gt, test = lab
+    name = test.names[0]
+    with KeyframeSelector(SelectorOptions(db, predictions=str(gt), mode="paper")) as sel:
+        for shape, bad in (((8, 8), False), ((7, 8), True), ((8, 7), True), ((8, 8, 3), False), ((8, 8, 4), False)):
+            r = sel.process(np.full(shape, 128, np.uint8), name)
+            assert (r.reason == Reason.BAD_IMAGE) is bad, (shape, r.reason, r.error)
+        for odd in (np.zeros((8, 8), np.float32), np.zeros((8, 8, 3, 1), np.uint8), None):
+            assert sel.process(odd, name).reason == Reason.BAD_IMAGE
