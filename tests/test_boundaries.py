@@ -165,5 +165,15 @@ def test_smallest_frame_the_selector_takes(lab):
         for shape, bad in (((8, 8), False), ((7, 8), True), ((8, 7), True), ((8, 8, 3), False), ((8, 8, 4), False)):
             r = sel.process(np.full(shape, 128, np.uint8), name)
             assert (r.reason == Reason.BAD_IMAGE) is bad, (shape, r.reason, r.error)
-        for odd in (np.zeros((8, 8), np.float32), np.zeros((8, 8, 3, 1), np.uint8), None):
-            assert sel.process(odd, name).reason == Reason.BAD_IMAGE
+            assert r.name == name and r.keyframe is False
+            if bad:
+                assert r.error == f"expected a uint8 image, got {shape}" and r.db_index == -1
+        for odd, desc in ((np.zeros((8, 8), np.float32), "(8, 8)"), (np.zeros((8, 8, 3, 1), np.uint8), "(8, 8, 3, 1)"),
+                          (None, "NoneType"), (np.zeros(64, np.uint8), "(64,)")):  # fmt: skip
+            r = sel.process(odd, name)
+            assert (r.reason, r.keyframe, r.name, r.error) == (
+                Reason.BAD_IMAGE,
+                False,
+                name,
+                f"expected a uint8 image, got {desc}",
+            )
