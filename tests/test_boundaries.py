@@ -153,6 +153,17 @@ def test_retrieval_options_at_their_edges():
         retrieve_literal(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [0, 0, 0], [1, 0, 0, 0], 1.0, "cosine")
     with pytest.raises(PoseError, match="d_th"):
         retrieve_literal(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [0, 0, 0], [1, 0, 0, 0], 0.0)
+    from ksapr.pose import ZERO_NORM
+    from ksapr.runtime.retrieval import PoseRetriever
+
+    p, q = np.zeros((2, 3)), np.array([[0.0, 1, 0, 0], [1.0, 0, 0, 0]])
+    r = PoseRetriever(p, q, 1.0)
+    for t, qq in (([[0.0, 0, 0]], [[ZERO_NORM, 0, 0, 0]]), (np.zeros((3, 1)), np.array([[ZERO_NORM], [0], [0], [0]]))):
+        assert retrieve_literal(p, q, t, qq, 1.0) == r.query(t, qq) == 1  # a norm of exactly ZERO_NORM is kept
+    tiny = [math.nextafter(ZERO_NORM, 0), 0, 0, 0]
+    for f in (lambda: retrieve_literal(p, q, [0, 0, 0], tiny, 1.0), lambda: r.query([0, 0, 0], tiny)):
+        with pytest.raises(PoseError, match="zero norm"):
+            f()
 
 
 def test_smallest_frame_the_selector_takes(lab):
