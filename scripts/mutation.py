@@ -221,10 +221,11 @@ def main(argv=None) -> int:
                 print(f"{name}: the test subset fails on the unmutated code", file=sys.stderr)
                 return 2
             muts = list(_mutants(src, functions))
-            if a.rerun:
+            if a.rerun:  # the previous run's kills stand; its survivors run again
                 alive = {
                     (r["line"], r["original"], r["mutated"]) for r in prev if r["target"] == name and not r["killed"]
                 }
+                results += [Result(**{**r, "equivalent": ""}) for r in prev if r["target"] == name and r["killed"]]
                 muts = [m for m in muts if m[:3] in alive]
             if a.limit:
                 muts = muts[: a.limit]
