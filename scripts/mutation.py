@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -77,6 +78,7 @@ TARGETS = {
             "tests/test_boundaries.py::test_smallest_frame_the_selector_takes",
             "tests/test_runtime.py::test_wrong_poses_rejected",
             "tests/test_runtime.py::test_bad_frames_do_not_stop_the_loop",
+            "tests/test_runtime.py::test_onnx_source_invalid_pose_and_conventions",
         ],
     ),
     "pose_conversion": (
@@ -100,6 +102,10 @@ TARGETS = {
     ),
 }
 
+#: Source lines left out of a target: the selector's speculation plumbing (which thread computes the
+#: query features, not what is decided; tests/test_threads.py owns it).
+SKIP_LINES = {"selector": re.compile(r"\bpending\b|\bfut\b|_release|_speculat")}
+
 #: (target, line, mutated code) → why no test can kill it.
 EQUIVALENT: dict[tuple[str, int, str], str] = {}
 
@@ -115,7 +121,7 @@ class Result:
     equivalent: str = ""
 
 
-def _mutants(path: Path, functions):
+def _mutants(path: Path, functions, skip=None):
     import libcst as cst
     from mutmut.mutation.file_mutation import create_mutations, deep_replace
 
@@ -123,6 +129,7 @@ def _mutants(path: Path, functions):
     module, mutations, _, _ = create_mutations(str(path), code)
     wrapper = cst.MetadataWrapper(module, unsafe_skip_copy=True)
     pos = wrapper.resolve(cst.metadata.PositionProvider)
+    lines = code.splitlines()
     for m in mutations:
         fn = m.contained_by_top_level_function
         name = getattr(getattr(fn, "name", None), "value", None)
@@ -133,6 +140,8 @@ def _mutants(path: Path, functions):
         if _is_error_message(m.original_node, m.mutated_node):
             continue  # an exception built with another message: the same typed error
         line = pos[m.original_node].start.line if m.original_node in pos else 0
+        if skip is not None and line and skip.search(lines[line - 1]):
+            continue
         new = deep_replace(module, m.original_node, m.mutated_node).code
         yield line, module.code_for_node(m.original_node), module.code_for_node(m.mutated_node), new
 
@@ -140,12 +149,11 @@ def _mutants(path: Path, functions):
 def _is_error_message(old, new) -> bool:
     import libcst as cst
 
-    def callee(n):
-        return (
-            getattr(n.func, "value", getattr(getattr(n.func, "attr", None), "value", ""))
-            if isinstance(n, cst.Call)
-            else ""
-        )
+    def callee(n) -> str:
+        if not isinstance(n, cst.Call):
+            return ""
+        f = n.func
+        return f.value if isinstance(f, cst.Name) else f.attr.value if isinstance(f, cst.Attribute) else ""
 
     name = callee(old)
     return name.endswith(("Error", "Exception")) and callee(new) == name
@@ -220,12 +228,14 @@ def main(argv=None) -> int:
             if _run_tests(copy, tests, a.timeout * 3):
                 print(f"{name}: the test subset fails on the unmutated code", file=sys.stderr)
                 return 2
-            muts = list(_mutants(src, functions))
+            muts = list(_mutants(src, functions, SKIP_LINES.get(name)))
+            kept_lines = {m[0] for m in muts}
             if a.rerun:  # the previous run's kills stand; its survivors run again
                 alive = {
                     (r["line"], r["original"], r["mutated"]) for r in prev if r["target"] == name and not r["killed"]
                 }
-                results += [Result(**{**r, "equivalent": ""}) for r in prev if r["target"] == name and r["killed"]]
+                results += [Result(**{**r, "equivalent": ""}) for r in prev
+                            if r["target"] == name and r["killed"] and r["line"] in kept_lines]  # fmt: skip
                 muts = [m for m in muts if m[:3] in alive]
             if a.limit:
                 muts = muts[: a.limit]
