@@ -229,13 +229,13 @@ def main(argv=None) -> int:
                 print(f"{name}: the test subset fails on the unmutated code", file=sys.stderr)
                 return 2
             muts = list(_mutants(src, functions, SKIP_LINES.get(name)))
-            kept_lines = {m[0] for m in muts}
+            current = {m[:3] for m in muts}
             if a.rerun:  # the previous run's kills stand; its survivors run again
                 alive = {
                     (r["line"], r["original"], r["mutated"]) for r in prev if r["target"] == name and not r["killed"]
                 }
                 results += [Result(**{**r, "equivalent": ""}) for r in prev
-                            if r["target"] == name and r["killed"] and r["line"] in kept_lines]  # fmt: skip
+                            if r["target"] == name and r["killed"] and (r["line"], r["original"], r["mutated"]) in current]  # fmt: skip
                 muts = [m for m in muts if m[:3] in alive]
             if a.limit:
                 muts = muts[: a.limit]
