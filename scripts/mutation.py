@@ -44,7 +44,7 @@ TARGETS = {
             "-m",
             "not shared",
             "-k",
-            "not 50.0",
+            "not random and not degenerate",
         ],
     ),
     "matching": (
@@ -204,7 +204,7 @@ def main(argv=None) -> int:
     ap.add_argument("--limit", type=int, default=0, help="at most N mutants per target (0: all)")
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds per mutant before it counts as killed")
     ap.add_argument("--json", help="write every mutant's result here")
-    ap.add_argument("--rerun", help="a previous --json: run only the mutants it did not kill (survivors)")
+    ap.add_argument("--rerun", help="a previous --json: run only the mutants it did not record as killed")
     a = ap.parse_args(argv)
     os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
     import cv2  # noqa: F401  (imported once, before the forks)
@@ -230,13 +230,11 @@ def main(argv=None) -> int:
                 return 2
             muts = list(_mutants(src, functions, SKIP_LINES.get(name)))
             current = {m[:3] for m in muts}
-            if a.rerun:  # the previous run's kills stand; its survivors run again
-                alive = {
-                    (r["line"], r["original"], r["mutated"]) for r in prev if r["target"] == name and not r["killed"]
-                }
+            if a.rerun:  # the previous run's kills stand; everything else (survivors, not run) runs
+                done = {(r["line"], r["original"], r["mutated"]) for r in prev if r["target"] == name and r["killed"]}
                 results += [Result(**{**r, "equivalent": ""}) for r in prev
                             if r["target"] == name and r["killed"] and (r["line"], r["original"], r["mutated"]) in current]  # fmt: skip
-                muts = [m for m in muts if m[:3] in alive]
+                muts = [m for m in muts if m[:3] not in done]
             if a.limit:
                 muts = muts[: a.limit]
             for k, (line, old, new, code) in enumerate(muts):
