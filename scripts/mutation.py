@@ -205,7 +205,14 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds per mutant before it counts as killed")
     ap.add_argument("--json", help="write every mutant's result here")
     ap.add_argument("--rerun", help="a previous --json: run only the mutants it did not record as killed")
+    ap.add_argument("--report", nargs="+", help="only print the summary of these --json files (EQUIVALENT applied)")
     a = ap.parse_args(argv)
+    if a.report:
+        rs = [Result(**r) for f in a.report for r in json.loads(Path(f).read_text())]
+        for r in rs:
+            r.equivalent = EQUIVALENT.get((r.target, r.line, r.mutated), "")
+        print(summary(rs))
+        return 0
     os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
     import cv2  # noqa: F401  (imported once, before the forks)
     import hypothesis  # noqa: F401
