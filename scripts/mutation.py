@@ -106,8 +106,12 @@ TARGETS = {
 #: query features, not what is decided; tests/test_threads.py owns it).
 SKIP_LINES = {"selector": re.compile(r"\bpending\b|\bfut\b|_release|_speculat")}
 
-#: (target, line, mutated code) → why no test can kill it.
-EQUIVALENT: dict[tuple[str, int, str], str] = {}
+#: (target, source line, a fragment of the mutated code, why no test can kill it).
+EQUIVALENT: list[tuple[str, int, str, str]] = []
+
+
+def equivalent(target: str, line: int, mutated: str) -> str:
+    return next((why for t, ln, frag, why in EQUIVALENT if t == target and ln == line and frag in mutated), "")
 
 
 @dataclass
@@ -210,7 +214,7 @@ def main(argv=None) -> int:
     if a.report:
         rs = [Result(**r) for f in a.report for r in json.loads(Path(f).read_text())]
         for r in rs:
-            r.equivalent = EQUIVALENT.get((r.target, r.line, r.mutated), "")
+            r.equivalent = equivalent(r.target, r.line, r.mutated)
         print(summary(rs))
         return 0
     os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
@@ -251,7 +255,7 @@ def main(argv=None) -> int:
                     killed = _run_tests(copy, tests, a.timeout)
                 finally:
                     src.write_text(original)
-                r = Result(name, line, old, new, killed, time.monotonic() - t0, EQUIVALENT.get((name, line, new), ""))
+                r = Result(name, line, old, new, killed, time.monotonic() - t0, equivalent(name, line, new))
                 results.append(r)
                 tag = "killed" if killed else ("equivalent" if r.equivalent else "SURVIVED")
                 print(f"[{name} {k + 1}/{len(muts)}] {tag:10s} {rel}:{line}: {old[:60]!r} → {new[:60]!r}", flush=True)
