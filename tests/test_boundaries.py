@@ -188,3 +188,46 @@ def test_smallest_frame_the_selector_takes(lab):
                 name,
                 f"expected a uint8 image, got {desc}",
             )
+
+
+def test_calibration_records_its_inputs_and_its_draw_is_seeded():
+    from ksapr.export.dbpack import calibrate_gamma
+
+    rng = np.random.default_rng(2)
+    descs = [rng.integers(0, 200, (20, 128)).astype(np.uint8) for _ in range(30)]
+    pos = np.arange(30.0)[:, None] * [1.0, 0, 0]  # every pair farther than d_th = 0.5: 435 pairs
+    cal = calibrate_gamma(pos, descs, d_th=0.5, ratio=0.6)
+    assert (cal.pairs, cal.d_th, cal.ratio, cal.seed) == (200, 0.5, 0.6, 0)  # 200 pairs by default, seed 0
+    assert cal.pair_counts == calibrate_gamma(pos, descs, d_th=0.5, ratio=0.6, seed=0).pair_counts
+    assert cal.pair_counts != calibrate_gamma(pos, descs, d_th=0.5, ratio=0.6, seed=1).pair_counts
+    two = calibrate_gamma(pos[:2], descs[:2], d_th=0.5, ratio=0.6, seed=3)  # two images are enough
+    assert (two.pairs, two.d_th, two.ratio, two.seed) == (1, 0.5, 0.6, 3) and two.note in ("", None)
+    none = calibrate_gamma(pos[:1], descs[:1], d_th=0.5, ratio=0.6, seed=4)
+    assert (none.pairs, none.suggested_gamma, none.d_th, none.ratio, none.seed) == (0, None, 0.5, 0.6, 4)
+
+
+def test_calibration_gives_up_after_fifty_draws_per_pair():
+    """The draw budget is 50 · max_pairs attempts: a seed whose first far pair comes at attempt 51 finds
+    nothing with max_pairs = 1, one whose first comes at attempt 50 finds it (the draw replayed here)."""
+    from ksapr.export.dbpack import calibrate_gamma
+
+    n = 40
+    pos = np.zeros((n, 3))
+    pos[0] = [10.0, 0, 0]  # only pairs with image 0 are far
+    descs = [np.random.default_rng(k).integers(0, 200, (12, 128)).astype(np.uint8) for k in range(n)]
+
+    def first_far(seed) -> int:
+        rng = np.random.default_rng(seed)
+        for k in range(1000):
+            i, j = (int(v) for v in rng.integers(0, n, 2))
+            if i != j and 0 in (i, j):
+                return k + 1
+        return 0
+
+    found = {}
+    for seed in range(5000):
+        found.setdefault(first_far(seed), seed)
+        if 50 in found and 51 in found:
+            break
+    assert calibrate_gamma(pos, descs, d_th=1.0, ratio=0.7, max_pairs=1, seed=found[50]).pairs == 1
+    assert calibrate_gamma(pos, descs, d_th=1.0, ratio=0.7, max_pairs=1, seed=found[51]).pairs == 0
