@@ -39,6 +39,9 @@ PARAM_CASES = [  # (field, value, valid)
 ]  # fmt: skip
 
 
+MESSAGES = {"d_th": "in [1e-06, 1e+06]", "gamma": "an integer in 1..1000000", "ratio": "in (0, 1]"}
+
+
 @pytest.mark.parametrize("field, value, valid", PARAM_CASES, ids=[f"{f}={v!r}" for f, v, _ in PARAM_CASES])
 def test_parameter_bounds(field, value, valid):
     base = {"d_th": 0.5, "gamma": 30, "ratio": 0.7}
@@ -47,8 +50,9 @@ def test_parameter_bounds(field, value, valid):
         assert p.validate("flag --x") is p
         assert getattr(DEFAULT_PARAMS.override(**{field: value}), field) == value
     else:
-        with pytest.raises(ParameterError, match=rf"^flag --x: {field} "):
+        with pytest.raises(ParameterError, match=rf"^flag --x: {field} ") as e:
             p.validate("flag --x")
+        assert str(e.value).endswith(f", got {value!r}") and MESSAGES[field] in str(e.value)
         with pytest.raises(ParameterError, match=rf"^{field} "):
             DEFAULT_PARAMS.override(**{field: value})
 
@@ -160,6 +164,18 @@ def test_retrieval_options_at_their_edges():
     r = PoseRetriever(p, q, 1.0)
     for t, qq in (([[0.0, 0, 0]], [[ZERO_NORM, 0, 0, 0]]), (np.zeros((3, 1)), np.array([[ZERO_NORM], [0], [0], [0]]))):
         assert retrieve_literal(p, q, t, qq, 1.0) == r.query(t, qq) == 1  # a norm of exactly ZERO_NORM is kept
+    # One huge component beside tiny ones, an integer quaternion whose square overflows int64, and a batch
+    # mixing 1e±160 rows: each retrieves as its unit quaternion does.
+    q4 = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+    r4 = PoseRetriever(np.zeros((4, 3)), q4, 1.0)
+    for k in range(4):
+        qq = np.full(4, 1e-300)
+        qq[k] = 1e300
+        assert retrieve_literal(np.zeros((4, 3)), q4, [0, 0, 0], qq, 1.0) == r4.query([0, 0, 0], qq) == k
+    big = np.array([0, 4_000_000_000, 0, 0])
+    assert retrieve_literal(np.zeros((4, 3)), q4, [0, 0, 0], big, 1.0) == r4.query([0, 0, 0], big) == 1
+    mixed = np.array([[1e-160, 0, 0, 0], [0, 1e160, 0, 0], [0, 0, 5.0, 0], [0, 0, 0, 2e170]])
+    assert r4.query_batch(np.zeros((4, 3)), mixed).tolist() == [0, 1, 2, 3]
     tiny = [math.nextafter(ZERO_NORM, 0), 0, 0, 0]
     for f in (lambda: retrieve_literal(p, q, [0, 0, 0], tiny, 1.0), lambda: r.query([0, 0, 0], tiny)):
         with pytest.raises(PoseError, match="zero norm"):

@@ -176,13 +176,14 @@ def test_prepared_and_session_lru_under_pressure():
     trains = [rng.integers(0, 200, (50 + 10 * k, 128)).astype(np.uint8) for k in range(4)]
     bf = BFMatcher()
     want = [bf.mask(q, t, 0.8) for t in trains]
-    g = GemmMatcher(1, "ort", sessions=1, prepared=2)
-    for _ in range(3):
-        for k, t in enumerate(trains):
-            for _ in range(2):
-                assert np.array_equal(g.mask(q, t, 0.8, key=("lru", k)), want[k])
-            assert list(g._prepared)[-1] == ("lru", k) and g._prepared[("lru", k)].session is not None
-            assert set(g._live) <= set(g._prepared) and len(g._live) == 1
+    for sessions, prepared in ((1, 2), (3, 2)):
+        g = GemmMatcher(1, "ort", sessions=sessions, prepared=prepared)
+        for _ in range(3):
+            for k, t in enumerate(trains):
+                for _ in range(2):
+                    assert np.array_equal(g.mask(q, t, 0.8, key=("lru", k)), want[k])
+                assert list(g._prepared)[-1] == ("lru", k) and g._prepared[("lru", k)].session is not None
+                assert set(g._live) <= set(g._prepared) and len(g._live) == min(sessions, prepared)
     with pytest.raises(KsaprError, match="named a 80×128 train set and now a 50×128 one"):
         g.mask(q, trains[0], 0.8, key=("lru", 3))
 
@@ -213,6 +214,7 @@ def test_gemm_refuses_what_it_cannot_match_exactly():
             arrs[which][0, 0] = bad
             with pytest.raises(KsaprError, match="integer descriptors in 0..255"):
                 g.mask(*arrs, 0.7)
+    q[0, :2], t[0, :2] = (0, 255), (255, 0)  # the range's ends are values like any other
     assert np.array_equal(g.mask(q.astype(np.float32), t.astype(np.float64), 0.7), BFMatcher().mask(q, t, 0.7))
     with pytest.raises(KsaprError, match=r"got \(128,\) and \(12, 128\)"):
         g.mask(q[0], t, 0.7)

@@ -75,11 +75,11 @@ def test_retrieval_against_an_independent_reference(seed, n, scale, sign):
     quaternions of several norms, so the query's normalisation matters)."""
     rng = _seeded(seed)
     d_th = 1.0
-    p = rng.integers(-2, 3, (n, 3)) * 0.5
+    p = rng.integers(-6, 7, (n, 3)) * 0.5  # several grid cells away from the origin
     pool = rng.normal(size=(3, 4))
     pool /= np.linalg.norm(pool, axis=1, keepdims=True)
     q = pool[rng.integers(0, 3, n)] * rng.choice([1.0, 0.5, 2.0], (n, 1))  # non-unit: q̂'s own norm matters
-    t = rng.integers(-2, 3, (6, 3)) * 0.5
+    t = rng.integers(-6, 7, (6, 3)) * 0.5
     qq = (pool[rng.integers(0, 3, 6)] + rng.normal(size=(6, 4)) * 0.3) * scale
     want = [_reference(p, q, t[i], qq[i], d_th, sign) for i in range(6)]
     r = PoseRetriever(p, q, RetrievalOptions(d_th, sign))
