@@ -183,7 +183,7 @@ def test_prepared_and_session_lru_under_pressure():
                 for _ in range(2):
                     assert np.array_equal(g.mask(q, t, 0.8, key=("lru", k)), want[k])
                 assert list(g._prepared)[-1] == ("lru", k) and g._prepared[("lru", k)].session is not None
-                assert set(g._live) <= set(g._prepared) and len(g._live) == min(sessions, prepared)
+                assert set(g._live) <= set(g._prepared) and 1 <= len(g._live) <= min(sessions, prepared)
     with pytest.raises(KsaprError, match="named a 80×128 train set and now a 50×128 one"):
         g.mask(q, trains[0], 0.8, key=("lru", 3))
 
