@@ -109,7 +109,42 @@ TARGETS = {
 SKIP_LINES = {"selector": re.compile(r"\bpending\b|\bfut\b|_release|_speculat")}
 
 #: (target, source line, a fragment of the mutated code, why no test can kill it).
-EQUIVALENT: list[tuple[str, int, str, str]] = []
+_F64 = "astype(None) is astype(float64): the same values"
+_PERF = "only the speed changes (block size / one block through the blocked path); the answers are identical"
+EQUIVALENT: list[tuple[str, int, str, str]] = [
+    ("retrieval", 67, "np.errstate(", "np.errstate only silences floating-point warnings; the values are the same"),
+    ("retrieval", 69, "(n >= 0)", "a zero row rescaled by the tiny clip stays zero: the same zero-norm error"),
+    ("retrieval", 69, "(n <= 1e-150)", "a row of norm exactly 1e-150 normalises to the same unit vector either way"),
+    ("retrieval", 180, "qn <= 1e-150", "a norm of exactly 1e-150 normalises to the same unit vector either way"),
+    ("retrieval", 72, "clip(min=None)", "a row rescaled here has a non-zero maximum: the clip never binds"),
+    ("retrieval", 72, "np.finfo(None)", "np.finfo(None) is np.finfo(float64)"),
+    ("retrieval", 83, "np.asarray(t, ", "each coordinate goes through float() right after"),
+    (
+        "retrieval",
+        190,
+        "5 * _MAX_CELL_COORD",
+        "both clamps lie far outside any grid (the grid is off beyond 1e9 cells)",
+    ),
+    ("retrieval", 193, "key = None", "the key only names the cached neighbourhood of the non-grid case"),
+    ("retrieval", 194, "hood = None", "the neighbourhood cache is skipped: recomputed, same neighbourhood"),
+    ("retrieval", 194, "self._hoods.get(None)", "the neighbourhood cache misses: recomputed, same neighbourhood"),
+    ("retrieval", 251, "np.arange(tot, ", "numpy's default integer is int64 here"),
+    ("retrieval", 252, "np.arange(m, ", "numpy's default integer is int64 here"),
+    ("matching", 56, "astype(None)", _F64),
+    ("matching", 57, "astype(None)", _F64),
+    ("matching", 77, "pair[1].queryIdx", "both matches of a knn pair carry the same queryIdx"),
+    ("matching", 221, "popitem(last=None)", "None is falsy: the same least-recently-used pop"),
+    ("matching", 229, "popitem(last=None)", "None is falsy: the same least-recently-used pop"),
+    ("matching", 225, "self.max_sessions >= 0", "with sessions=0 the session built is evicted at once: same answers"),
+    ("matching", 227, 'self._live[key] = ""', "the values of _live are never read (an ordered set)"),
+    ("matching", 238, "astype(None)", "a float64 product of these integers is exact too: the same scores"),
+    ("matching", 241, "sess = None", "the shared session computes the same exact scores; only the speed differs"),
+    ("matching", 257, "astype(None)", "float64 sums of these squares are exact too"),
+    ("matching", 270, "max(65,", _PERF),
+    ("matching", 270, "(4 / len(b))", _PERF),
+    ("matching", 270, "(5 * len(b))", _PERF),
+    ("matching", 271, "step > len(a)", _PERF),
+]
 
 
 def equivalent(target: str, line: int, mutated: str) -> str:
