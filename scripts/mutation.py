@@ -125,6 +125,7 @@ EQUIVALENT: list[tuple[str, int, str, str]] = [
     ("retrieval", 194, "self._hoods.get(None)", "the neighbourhood cache misses: recomputed, same neighbourhood"),
     ("retrieval", 251, "np.arange(tot, ", "numpy's default integer is int64 here"),
     ("retrieval", 252, "np.arange(m, ", "numpy's default integer is int64 here"),
+    ("pose_conversion", 25, "np.asarray(t, ", "t @ WORLD_FLIP.T yields float64 from any numeric t"),
     ("matching", 56, "astype(None)", _F64),
     ("matching", 57, "astype(None)", _F64),
     ("matching", 77, "1", "both matches of a knn pair carry the same queryIdx"),
