@@ -197,7 +197,7 @@ def test_smallest_frame_the_selector_takes(lab):
             if bad:
                 assert r.error == f"expected a uint8 image, got {shape}" and r.db_index == -1
         for odd, desc in ((np.zeros((8, 8), np.float32), "(8, 8)"), (np.zeros((8, 8, 3, 1), np.uint8), "(8, 8, 3, 1)"),
-                          (None, "NoneType"), (np.zeros(64, np.uint8), "(64,)")):  # fmt: skip
+                          (None, "NoneType"), ([[1, 2]], "list"), (np.zeros(64, np.uint8), "(64,)")):  # fmt: skip
             r = sel.process(odd, name)
             assert (r.reason, r.keyframe, r.name, r.error) == (
                 Reason.BAD_IMAGE,
