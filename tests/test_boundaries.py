@@ -167,12 +167,16 @@ def test_retrieval_options_at_their_edges():
         assert retrieve_literal(p, q, t, qq, 1.0) == r.query(t, qq) == 1  # a norm of exactly ZERO_NORM is kept
     # One huge component beside tiny ones, an integer quaternion whose square overflows int64, and a batch
     # mixing 1e±160 rows: each retrieves as its unit quaternion does.
-    q4 = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+    for order in (range(4), range(3, -1, -1)):  # both orders: a NaN distance would pick the last index
+        q4 = np.eye(4)[list(order)]
+        r4 = PoseRetriever(np.zeros((4, 3)), q4, 1.0)
+        for k in range(4):
+            qq = np.full(4, 1e-300)
+            qq[k] = 1e300
+            want = list(order).index(k)
+            assert retrieve_literal(np.zeros((4, 3)), q4, [0, 0, 0], qq, 1.0) == r4.query([0, 0, 0], qq) == want
+    q4 = np.eye(4)
     r4 = PoseRetriever(np.zeros((4, 3)), q4, 1.0)
-    for k in range(4):
-        qq = np.full(4, 1e-300)
-        qq[k] = 1e300
-        assert retrieve_literal(np.zeros((4, 3)), q4, [0, 0, 0], qq, 1.0) == r4.query([0, 0, 0], qq) == k
     big = np.array([0, 4_000_000_000, 0, 0])
     assert retrieve_literal(np.zeros((4, 3)), q4, [0, 0, 0], big, 1.0) == r4.query([0, 0, 0], big) == 1
     mixed = np.array([[1e-160, 0, 0, 0], [0, 1e160, 0, 0], [0, 0, 5.0, 0], [0, 0, 0, 2e170]])
@@ -248,3 +252,35 @@ def test_calibration_gives_up_after_fifty_draws_per_pair():
             break
     assert calibrate_gamma(pos, descs, d_th=1.0, ratio=0.7, max_pairs=1, seed=found[50]).pairs == 1
     assert calibrate_gamma(pos, descs, d_th=1.0, ratio=0.7, max_pairs=1, seed=found[51]).pairs == 0
+
+
+def test_apr_output_checks_and_double_precision(lab, tmp_path):
+    """An ONNX APR's float32 output: NaN is invalid_pose (with the frame's name, not a keyframe, the reason
+    in words); the identity rotation is a valid pose; the kept pose is the output in double precision,
+    the quaternion normalised in double."""
+    import warnings
+
+    from synth import make_pose_onnx
+
+    from ksapr.runtime.selector import KeyframeSelector, Reason, SelectorOptions
+
+    db = lab[1]
+    img = np.full((48, 64, 3), 90, np.uint8)
+    cases = {
+        "nan": [0, 0, 0, 1, 0, 0, 0],
+        "identity": [0.05, 0, 0, 1, 0, 0, 0],
+        "raw": [0.1, 0.2, 0.3, 0.9, 0.1, -0.2, 0.3],
+    }
+    got = {}
+    for k, pose in cases.items():
+        m = make_pose_onnx(tmp_path / f"{k}.onnx", pose, size=(16, 16), nan=k == "nan")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with KeyframeSelector(SelectorOptions(db, model=m, mode="paper")) as sel:
+                got[k] = sel.process(img, "f.png")
+    r = got["nan"]
+    assert (r.reason, r.name, r.keyframe) == (Reason.INVALID_POSE, "f.png", False)
+    assert r.error.startswith("APR output [") and r.error.endswith("is not a valid pose")
+    assert got["identity"].reason != Reason.INVALID_POSE and got["identity"].q == [1.0, 0.0, 0.0, 0.0]
+    p = np.asarray(cases["raw"], np.float32).astype(np.float64)
+    assert got["raw"].t == p[:3].tolist() and got["raw"].q == (p[3:] / np.linalg.norm(p[3:])).tolist()
