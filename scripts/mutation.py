@@ -76,6 +76,7 @@ TARGETS = {
         [
             "tests/test_boundaries.py::test_matches_equal_to_gamma_is_a_keyframe_in_both_modes",
             "tests/test_boundaries.py::test_smallest_frame_the_selector_takes",
+            "tests/test_boundaries.py::test_apr_output_checks_and_double_precision",
             "tests/test_runtime.py::test_wrong_poses_rejected",
             "tests/test_runtime.py::test_bad_frames_do_not_stop_the_loop",
             "tests/test_runtime.py::test_onnx_source_invalid_pose_and_conventions",
