@@ -284,3 +284,33 @@ def test_apr_output_checks_and_double_precision(lab, tmp_path):
     assert got["identity"].reason != Reason.INVALID_POSE and got["identity"].q == [1.0, 0.0, 0.0, 0.0]
     p = np.asarray(cases["raw"], np.float32).astype(np.float64)
     assert got["raw"].t == p[:3].tolist() and got["raw"].q == (p[3:] / np.linalg.norm(p[3:])).tolist()
+
+
+def test_stage_timings_first_image_and_the_luma_plane(lab, monkeypatch):
+    """With a fake clock (one 2⁻¹⁰ s tick per reading) every stage reads exactly one tick in ms; the first
+    database image (index 0) is verified like any other; a camera frame's luma plane, when given, is what
+    SIFT sees (a blank colour frame beside it changes nothing)."""
+    import cv2
+
+    import ksapr.runtime.selector as selector
+    from ksapr.posefile import PoseSet
+    from ksapr.runtime.database import open_database
+    from ksapr.runtime.selector import CameraFrame, KeyframeSelector, Reason, SelectorOptions
+
+    root, db, _, test = lab
+    with open_database(db) as d:
+        t0, q0, name0 = d.positions[0].astype(float), d.rotations[0].astype(float), d.names[0]
+    clock = iter(range(10**9))
+    monkeypatch.setattr(selector, "_now", lambda: next(clock) * 2.0**-10)
+    tick = 1e3 * 2.0**-10
+    pred = PoseSet([test.names[0]], [t0], [q0])
+    with KeyframeSelector(SelectorOptions(db, predictions=pred, mode="paper")) as sel:
+        img = cv2.imread(str(root / name0))
+        r = sel.process(img, test.names[0])
+        assert (r.db_index, r.db_name) == (0, name0) and r.reason in (Reason.KEYFRAME, Reason.FEW_MATCHES)
+        assert r.matches > 0
+        for stage in ("retrieve", "db_features", "match", "query_features"):
+            assert r.timings[stage] == tick, stage
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        f = sel.process_frame(CameraFrame(test.names[0], bgr=np.zeros_like(img), luma=gray))
+        assert f.matches == r.matches
