@@ -128,6 +128,7 @@ EQUIVALENT: list[tuple[str, int, str, str]] = [
     ("retrieval", 251, "np.arange(tot, ", "numpy's default integer is int64 here"),
     ("retrieval", 252, "np.arange(m, ", "numpy's default integer is int64 here"),
     ("pose_conversion", 25, "np.asarray(t, ", "t @ WORLD_FLIP.T yields float64 from any numeric t"),
+    ("selector", 369, "2", "numpy takes any negative size as the one unknown dimension: reshape(-2) = reshape(-1)"),
     ("selector", 400, "key=None", "an unkeyed match prepares the same side again: same count, only slower"),
     ("selector", 400, "self.ratio, )", "an unkeyed match prepares the same side again: same count, only slower"),
     ("matching", 56, "astype(None)", _F64),

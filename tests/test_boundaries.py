@@ -284,6 +284,17 @@ def test_apr_output_checks_and_double_precision(lab, tmp_path):
     assert got["identity"].reason != Reason.INVALID_POSE and got["identity"].q == [1.0, 0.0, 0.0, 0.0]
     p = np.asarray(cases["raw"], np.float32).astype(np.float64)
     assert got["raw"].t == p[:3].tolist() and got["raw"].q == (p[3:] / np.linalg.norm(p[3:])).tolist()
+    with KeyframeSelector(SelectorOptions(db, predictions=lab[2], mode="paper")) as sel:
+        sel._predict = lambda *a: np.arange(8.0)  # too long: the message lists the first seven values
+        r = sel.process(img, "g.png")
+        assert (r.reason, r.error) == (
+            Reason.INVALID_POSE,
+            "APR output [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0] is not a valid pose",
+        )
+        sel._predict = lambda *a: [0.0, 0, 0, 1e-12, 0, 0, 0]  # a quaternion norm of exactly 1e-12 is kept
+        assert sel.process(img, "g.png").q == [1.0, 0.0, 0.0, 0.0]
+        sel._predict = lambda *a: [0.0, 0, 0, math.nextafter(1e-12, 0), 0, 0, 0]
+        assert sel.process(img, "g.png").reason == Reason.INVALID_POSE
 
 
 def test_stage_timings_first_image_and_the_luma_plane(lab, monkeypatch):
