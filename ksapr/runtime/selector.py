@@ -166,7 +166,8 @@ class FrameResult:
         return d
 
 
-def _now() -> float:
+def now() -> float:
+    """The selector's clock (seconds; stage timings are differences of it, in ms)."""
     return time.perf_counter()
 
 
@@ -247,13 +248,13 @@ class KeyframeSelector:
         """The query's SIFT ``(keypoints, descriptors)``, as the frame path computes it (timed into ``tm`` as
         ``feature_preprocess`` and ``query_features``); the schedule runs it, speculatively or after the
         APR.  ``src``: the frame (BGR or gray array) or its file, decoded here at full resolution."""
-        t0 = _now()
+        t0 = now()
         bgr = src if isinstance(src, np.ndarray) else read_image(src)  # bounded, header-checked
         gray = preprocess(bgr, self.feature_options)
-        t1 = _now()
+        t1 = now()
         kp, de = self._query_sift(gray)
         tm["feature_preprocess"] = 1e3 * (t1 - t0)
-        tm["query_features"] = 1e3 * (_now() - t1)
+        tm["query_features"] = 1e3 * (now() - t1)
         return kp, de
 
     def process_file(self, path: str | os.PathLike, name: str | None = None) -> FrameResult:
@@ -264,7 +265,7 @@ class KeyframeSelector:
         for SIFT (inside ``feature_preprocess``, exactly the pixels the database was built from).
         In ``fast`` mode the SIFT branch decodes in its own thread, concurrently with the APR."""
         name = name if name is not None else Path(path).name
-        t0 = _now()
+        t0 = now()
         from_file = str(path) if self.apr.model is not None else None  # SIFT decodes the file itself
         ticket = self.schedule.begin_frame(self.query_features, from_file) if from_file else None
         try:
@@ -272,7 +273,7 @@ class KeyframeSelector:
             err = None
         except KsaprError as e:  # missing, not a regular file, too large, lying header, undecodable
             img, err = None, str(e)
-        dt = 1e3 * (_now() - t0)
+        dt = 1e3 * (now() - t0)
         if img is None:
             if ticket is not None:
                 self.schedule.apr_done(ticket)
@@ -282,7 +283,7 @@ class KeyframeSelector:
 
     def process(self, image: np.ndarray, name: str) -> FrameResult:
         """One decoded frame (uint8 BGR or gray image).  Never raises on bad frame data."""
-        return self._frame(image, name, _now(), {}, None, None)
+        return self._frame(image, name, now(), {}, None, None)
 
     def process_frame(self, frame: CameraFrame) -> FrameResult:
         """A camera-like frame: decoded pixels, as the phone's camera hands them over (so the timed
@@ -290,7 +291,7 @@ class KeyframeSelector:
         as is; ``bgr`` (any size) feeds the APR.  Decisions are those of :meth:`process` on the same
         pixels."""
         color = frame.bgr if frame.bgr is not None else frame.luma
-        return self._frame(color, frame.name, _now(), {}, None, frame.luma)
+        return self._frame(color, frame.name, now(), {}, None, frame.luma)
 
     def _frame(self, image, name: str, t0: float, tm: dict, ticket, features_from) -> FrameResult:
         """APR source + schedule + :meth:`verify`; a failing frame becomes its :class:`FrameResult`."""
@@ -323,7 +324,7 @@ class KeyframeSelector:
             if ticket is not None:
                 self.schedule.abandon(ticket)  # a no-op once its result was used
         r.timings = tm
-        tm["total"] = 1e3 * (_now() - t0)
+        tm["total"] = 1e3 * (now() - t0)
         return r
 
     def verify(self, pose, query_features, name: str = "", timings: dict | None = None) -> FrameResult:
@@ -344,28 +345,28 @@ class KeyframeSelector:
             )
         t, q = out[:3], out[3:] / np.linalg.norm(out[3:])
         res = FrameResult(name, False, Reason.NO_CANDIDATE, t.tolist(), q.tolist(), timings=tm)
-        t1 = _now()
+        t1 = now()
         j = self.retriever.query(t, q)
-        tm["retrieve"] = 1e3 * (_now() - t1)
+        tm["retrieve"] = 1e3 * (now() - t1)
         if j < 0:
             return res  # early exit: nothing to verify against
         res.db_index, res.db_name = j, self.db.names[j]
         q_desc = query_features() if callable(query_features) else query_features
         db_desc = self._db_descriptors(j, tm)
-        t2 = _now()
-        res.matches = self.matcher.count(q_desc, db_desc, self.ratio, key=j)  # key: reuse the DB side
-        tm["match"] = 1e3 * (_now() - t2)
+        t2 = now()
+        res.matches = self.matcher.count(q_desc, db_desc, self.ratio, key=(self.db, j))  # this database's image j
+        tm["match"] = 1e3 * (now() - t2)
         res.keyframe = is_keyframe(res.matches, self.gamma)
         res.reason = Reason.KEYFRAME if res.keyframe else Reason.FEW_MATCHES
         return res
 
     def _db_descriptors(self, j: int, tm: dict) -> np.ndarray:
-        t0 = _now()
+        t0 = now()
         if self.use_db_features:
             de = self.db.features(j)[1]
         else:
             de = self._db_sift(self.db.image(j))[1]
-        tm["db_features"] = 1e3 * (_now() - t0)
+        tm["db_features"] = 1e3 * (now() - t0)
         return de
 
     def close(self):
