@@ -39,7 +39,7 @@ def cs(tmp_path_factory):
     from ksapr.datasets import load_dataset
     from ksapr.export.dbpack import PackOptions, pack_dataset
     from ksapr.posefile import write_poses
-    from ksapr.unity_bridge.bundle import build_bundle
+    from ksapr.unity_bridge.bundle import build_bundle, scripts_dir
     from ksapr.unity_bridge.simulate import SIM, build
 
     d = tmp_path_factory.mktemp("csb")
@@ -50,7 +50,7 @@ def cs(tmp_path_factory):
     model = make_pose_onnx(d / "m.onnx", [0, 0, 0, 1, 0, 0, 0], size=(32, 32))
     build_bundle(str(model), str(d / "lab.ksdb"), str(d / "b"), warn=lambda s: None)
     libdir, _ = build(d / "b")  # the simulator's native OpenCV shim
-    scripts = d / "b" / "Assets" / "KSAPR" / "Scripts"
+    scripts = scripts_dir(d / "b")
     exe = d / "boundaries.exe"
     r = subprocess.run([shutil.which("mcs"), "-nologo", f"-out:{exe}", str(DRIVER), str(SIM / "OpenCVForUnityShim.cs"),
                         *(str(scripts / s) for s in SCRIPTS)], capture_output=True, text=True)  # fmt: skip
