@@ -124,6 +124,41 @@ def add_schedule(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_quat_distance(p: argparse.ArgumentParser, deprecated_flag: bool = False) -> None:
+    """``--quat-distance`` (every command that retrieves); ``deprecated_flag``: also the old
+    ``--sign-invariant`` spelling of ``--quat-distance sign_invariant`` (kept one release, warns)."""
+    from ksapr.runtime.retrieval import QUAT_DISTANCES
+
+    p.add_argument(
+        "--quat-distance",
+        default="euclidean",
+        choices=list(QUAT_DISTANCES),
+        help="retrieval's quaternion distance (euclidean is the paper's; sign_invariant a deviation)",
+    )
+    if deprecated_flag:
+        p.add_argument(
+            "--sign-invariant",
+            action=_DeprecatedConst,
+            dest="quat_distance",
+            const="sign_invariant",
+            help="deprecated spelling of --quat-distance sign_invariant",
+        )
+
+
+class _DeprecatedConst(argparse.Action):
+    """An old flag that still works: stores ``const`` and says which spelling replaces it (stderr)."""
+
+    def __init__(self, option_strings, dest, const=None, **kw):
+        super().__init__(option_strings, dest, nargs=0, const=const, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import sys
+
+        new = f"--{self.dest.replace('_', '-')} {self.const}"
+        print(f"warning: {option_string} is deprecated; use {new}", file=sys.stderr)
+        setattr(namespace, self.dest, self.const)
+
+
 def schedule_arg(a: argparse.Namespace) -> str | None:
     return None if a.schedule == "auto" else a.schedule
 

@@ -118,3 +118,14 @@ def test_dfnet_cambridge_reproduces_paper_table4(shared_data, capsys, scene):
     else:
         assert round(d["all"]["median_r"], 2) == r
     assert d["kept"]["n"] < d["all"]["n"] and d["kept"]["median_t"] <= d["all"]["median_t"]
+
+
+def test_quat_distance_flag_and_its_deprecated_spelling(capsys):
+    """ksapr-eval takes ksapr-run's --quat-distance; the old --sign-invariant still works and warns."""
+    new = run_json(capsys, ["--example", "--quat-distance", "sign_invariant"])
+    assert eval_main(["--example", "--sign-invariant", "--json"]) == 0
+    out = capsys.readouterr()
+    assert (
+        json.loads(out.out) == new and "--sign-invariant is deprecated; use --quat-distance sign_invariant" in out.err
+    )
+    assert run_json(capsys, ["--example"]) == run_json(capsys, ["--example", "--quat-distance", "euclidean"])

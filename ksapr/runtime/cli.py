@@ -14,6 +14,7 @@ from ksapr.cli_util import (
     Terminated,
     accuracy_table,
     add_json,
+    add_quat_distance,
     add_quiet,
     add_schedule,
     add_threads,
@@ -39,11 +40,7 @@ def eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", help="ground truth of the same frames, same format")
     p.add_argument("--train", help="database (training) poses for the retrieval filter")
     p.add_argument("--dth", type=float, help="retrieval distance threshold d_th (scene units)")
-    p.add_argument(
-        "--sign-invariant",
-        action="store_true",
-        help="quaternion distance min(|q-q'|,|q+q'|) (deviation from the paper)",
-    )
+    add_quat_distance(p, deprecated_flag=True)
     p.add_argument(
         "--allow-missing",
         action="store_true",
@@ -72,7 +69,7 @@ def eval_main(argv=None) -> int:
         dth = args.dth
     if dth is not None and not dth > 0:
         raise KsaprError(f"--dth must be positive, got {dth}")
-    ev = evaluate(pred, gt, train, dth, args.allow_missing, "sign_invariant" if args.sign_invariant else "euclidean")
+    ev = evaluate(pred, gt, train, dth, args.allow_missing, args.quat_distance)
     d = ev.to_dict()
     if args.json:
         print(dumps(d))
@@ -98,7 +95,6 @@ def eval_main(argv=None) -> int:
 
 def run_parser() -> argparse.ArgumentParser:
     from ksapr.datasets import SPLITS
-    from ksapr.runtime.retrieval import QUAT_DISTANCES
     from ksapr.runtime.selector import MODES
 
     p = make_parser("ksapr-run", "Run the KS-APR keyframe selector over frames.")
@@ -122,12 +118,7 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--dth", type=float, help="override the database's d_th (scene units)")
     p.add_argument("--gamma", type=int, help="override the database's γ (good matches for a keyframe)")
     p.add_argument("--ratio", type=float, help="override the database's Lowe ratio")
-    p.add_argument(
-        "--quat-distance",
-        default="euclidean",
-        choices=list(QUAT_DISTANCES),
-        help="retrieval's quaternion distance (euclidean is the paper's; sign_invariant a deviation)",
-    )
+    add_quat_distance(p)
     p.add_argument("--gt", help="ground truth pose file (prints the paper table)")
     p.add_argument("--out", help="write one JSON line per frame to this file")
     p.add_argument("--kept", help="write the keyframes' predicted poses to this file (pose file format)")
