@@ -72,7 +72,17 @@ def ancestor_problem(p: Path) -> str | None:
     each existing ancestor must be owned by the current user or root, and if others may write in it,
     have the sticky bit (as /tmp does), so nobody else can rename what is in it."""
     uid = os.getuid() if hasattr(os, "getuid") else None
-    for a in Path(os.path.abspath(p)).parents:
+    spelled = Path(os.path.abspath(p))
+    for a in spelled.parents:  # a link on the way is another user's to point elsewhere at any time
+        try:
+            st = os.lstat(a)
+        except OSError:
+            continue
+        if stat.S_ISLNK(st.st_mode) and uid is not None and st.st_uid not in (uid, 0):
+            return f"its folder {a} is a symbolic link owned by uid {st.st_uid}"
+    # the folders the path really goes through (a link's target may sit in another user's folder)
+    real = Path(os.path.realpath(spelled.parent)) / spelled.name
+    for a in dict.fromkeys([*spelled.parents, *real.parents]):
         try:
             st = os.stat(a)
         except OSError:

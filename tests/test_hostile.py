@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import stat
 import subprocess
@@ -798,6 +799,43 @@ def test_simulate_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_pat
     record("bundle code", f"{case}_not_executed", not marker.exists(), "code execution: the bundle's C# ran")
 
 
+def _rt(b: Path) -> Path:
+    return next(b.glob("Packages/*/Runtime"))
+
+
+def _json_edit(p: Path, **over) -> None:
+    p.write_text(json.dumps({**json.loads(p.read_text()), **over}))
+
+
+_EVIL_CS = 'public static class Evil { static Evil() { System.IO.File.WriteAllText("ran.txt", "x"); } }\n'
+#: Code or build input Unity would compile, load or fetch, listed in a resealed manifest: --verify
+#: must refuse each (only the kit's own files, with the kit's package.json and .asmdef, are a bundle).
+FOREIGN_CODE_CASES = {
+    "upper_case_extension": lambda b: (b / "Assets" / "Evil.CS").write_text(_EVIL_CS),
+    "mixed_case_extension_in_runtime": lambda b: (_rt(b) / "Evil.Cs").write_text(_EVIL_CS),
+    "managed_plugin_dll": lambda b: ((b / "Assets" / "Plugins").mkdir(), (b / "Assets" / "Plugins" / "e.dll").write_bytes(b"MZ" + bytes(64))),
+    "native_plugin_so": lambda b: (b / "Assets" / "libe.so").write_bytes(b"\x7fELF" + bytes(64)),
+    "compiler_response_file": lambda b: (b / "Assets" / "csc.rsp").write_text("-r:e.dll\n-define:E\n"),
+    "second_asmdef": lambda b: (b / "Assets" / "E.asmdef").write_text(json.dumps({"name": "E"})),
+    "asmdef_unsafe_precompiled": lambda b: _json_edit(_rt(b) / "KsApr.Runtime.asmdef", allowUnsafeCode=True, precompiledReferences=["e.dll"]),
+    "package_json_extra_field": lambda b: _json_edit(next(b.glob("Packages/*/package.json")), scopedRegistries=[{"url": "http://e"}]),
+    "project_manifest_git_dependency": lambda b: (b / "Packages" / "manifest.json").write_text(json.dumps({"dependencies": {"com.e": "https://e/x.git"}})),
+    "kit_script_copied_elsewhere": lambda b: shutil.copy(_rt(b) / "KsAprRetrieval.cs", b / "Assets" / "KsAprRetrieval.cs"),
+    "kit_sim_script_added": lambda b: shutil.copy(Path(__file__).parents[1] / "ksapr" / "unity_bridge" / "sim" / "KsAprSimulate.cs", _rt(b) / "KsAprSimulate.cs"),
+    "webgl_jslib": lambda b: (b / "Assets" / "e.jslib").write_text("mergeInto(LibraryManager.library, {});"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(FOREIGN_CODE_CASES))
+def test_verify_refuses_foreign_code_even_when_the_manifest_lists_it(env, tmp_path, capsys, name):
+    from hostile import reseal
+
+    b = _copy_bundle(env, tmp_path)
+    FOREIGN_CODE_CASES[name](b)
+    reseal(b)
+    call(export_main, ["unity", "--verify", b], capsys, "bundle code", f"foreign_{name}")
+
+
 SYMLINK_CASES = {
     "folder_link_to_etc": lambda b: (b / "Assets" / "etclink").symlink_to("/etc"),
     "folder_link_deep": lambda b: (next(b.glob("Packages/*/Runtime")) / "more").symlink_to("/usr/share"),
@@ -895,6 +933,37 @@ def test_a_cache_folder_that_is_not_private_is_not_used(env, tmp_path, capsys, m
             st = os.lstat(bad)
             ok = stat.S_ISDIR(st.st_mode) and stat.S_IMODE(st.st_mode) == 0o700 and "C# reader: ok" in out
             record(c, f"{name}_replaced_by_a_private_folder", ok, oct(st.st_mode))
+
+
+def _link_owned_by_other(t: Path) -> Path:
+    (t / "real").mkdir(0o700)
+    (t / "link").symlink_to(t / "real")
+    os.lchown(t / "link", 12345, 12345)  # its owner can delete it and point it elsewhere at any time
+    return t / "link" / "cache"
+
+
+def _link_into_other_users_folder(t: Path) -> Path:
+    (t / "home").mkdir(0o755)
+    (t / "home" / "real").mkdir(0o700)  # ours, but inside a folder the other user can rename it out of
+    os.chown(t / "home", 12345, 12345)
+    (t / "link").symlink_to(t / "home" / "real")
+    return t / "link" / "cache"
+
+
+CACHE_PATH_CASES = {"ancestor_link_owned_by_other": _link_owned_by_other,
+                    "link_into_other_users_folder": _link_into_other_users_folder}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(CACHE_PATH_CASES))
+def test_a_cache_reached_through_another_users_link_is_not_used(tmp_path, monkeypatch, name):
+    if os.getuid() != 0:
+        pytest.skip("chown to another user needs root")
+    from ksapr.cache import CacheWarning, private_dir
+
+    _cache_env(monkeypatch, CACHE_PATH_CASES[name](tmp_path))
+    with pytest.warns(CacheWarning, match="uid 12345"):
+        d = private_dir("csharp")
+    record("caches", f"path_{name}_not_used", d is None, f"used {d}")
 
 
 def _split_cache(env, tmp_path, monkeypatch) -> tuple[Path, str]:

@@ -405,6 +405,9 @@ def _file_problems(root: Path, mpath: Path, files: dict, man_scene: str = "") ->
     required += [f"{pkg}/package.json", f"{pkg}/Samples~/KsAprScene/{SAMPLE}"]
     required += [f"{scene_rel}/model.onnx", f"{scene_rel}/database.ksdb", "README.md"]
     bad += [f"{r}: not in the manifest" for r in required if r not in files]
+    # The kit writes exactly these files: anything else listed (a .CS, a .dll, a csc.rsp, another
+    # .asmdef or package) is code or build input Unity would pick up, whatever its checksum.
+    bad += [f"{rel}: not a file ksapr writes into a bundle" for rel in sorted(set(files) - set(required))]
     extra = sorted(files_under(root) - set(files) - {mpath.relative_to(root).as_posix()})
     bad += [f"{e}: in the bundle but not in the manifest" for e in extra]
     return bad
@@ -571,13 +574,22 @@ def package_problems(root: Path, scene: str) -> list[str]:
     except (OSError, ValueError) as e:
         return [f"{pkg.relative_to(root)}/package.json: unreadable ({e})"]
     want = package_json(scene)
-    for k in ("name", "version", "dependencies"):
-        if pj.get(k) != want[k]:
-            out.append(f"{pkg.relative_to(root)}/package.json: '{k}' is {pj.get(k)!r}, expected {want[k]!r}")
+    if not isinstance(pj, dict):
+        return [f"{pkg.relative_to(root)}/package.json: not a JSON object"]
+    for k in sorted(set(want) | set(pj)):  # every field, not only the named ones (no extra dependency)
+        if pj.get(k) != want.get(k):
+            out.append(f"{pkg.relative_to(root)}/package.json: '{k}' is {pj.get(k)!r}, expected {want.get(k)!r}")
     try:
         asm = json.loads((pkg / "Runtime" / "KsApr.Runtime.asmdef").read_text())
-        if asm.get("name") != "KsApr.Runtime":
-            out.append(f"{pkg.relative_to(root)}/Runtime/KsApr.Runtime.asmdef: 'name' is {asm.get('name')!r}")
+        want_asm = runtime_asmdef()
+        if not isinstance(asm, dict):
+            asm = {"name": asm}
+        for k in sorted(set(want_asm) | set(asm)):  # no unsafe code, precompiled or other references
+            if asm.get(k) != want_asm.get(k):
+                out.append(
+                    f"{pkg.relative_to(root)}/Runtime/KsApr.Runtime.asmdef: '{k}' is {asm.get(k)!r}, "
+                    f"expected {want_asm.get(k)!r}"
+                )
     except (OSError, ValueError) as e:
         out.append(f"{pkg.relative_to(root)}/Runtime/KsApr.Runtime.asmdef: unreadable ({e})")
     return out
