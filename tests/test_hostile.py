@@ -1065,6 +1065,33 @@ def test_a_dead_worker_fails_the_packing_at_once_naming_image_and_signal(tmp_pat
     )
 
 
+def test_a_worker_killed_between_two_images_fails_the_packing_in_one_line(tmp_path):
+    """The worker dies after delivering a result and before it is handed its next image: the parent's
+    hand-over hits a closed pipe, which must be the same one-line error, not a BrokenPipeError."""
+    import multiprocessing as mp
+
+    from ksapr.errors import DatasetError
+    from ksapr.export.dbpack import map_workers
+
+    ds = load_dataset(make_7scenes(tmp_path / "s", n=6))
+    jobs = [(p, PackOptions(progress=False), False) for p in ds.paths]
+
+    def kill_workers():
+        for ch in mp.active_children():
+            if ch.name == "ksapr-pack":
+                os.kill(ch.pid, signal.SIGKILL)
+                ch.join(5)
+
+    try:
+        map_workers(jobs, 2, kill_workers)
+        outcome = "wrong: no error"
+    except DatasetError as e:
+        outcome = "ok" if "SIGKILL" in str(e) and ".png" in str(e) else f"wrong: {e}"
+    except BaseException as e:
+        outcome = f"crash: {type(e).__name__}: {e}"
+    record("worker death", "db_worker_killed_between_images_one_line", outcome == "ok", outcome)
+
+
 def _far_frames(env, tmp_path, n_frames: int) -> tuple[Path, Path]:
     """Phone-size frames (1920×1080) and a constant far-away pose: every frame abandons its SIFT."""
     import cv2

@@ -269,11 +269,21 @@ def map_workers(jobs: list, workers: int, on_done=lambda: None, what=lambda job:
     todo = list(range(len(jobs)))[::-1]
     done = 0
 
+    def died(k: int, i: int) -> DatasetError:
+        procs[k].join(5)
+        return DatasetError(
+            f"a packing worker died ({_signal_name(procs[k].exitcode)}) while packing "
+            f"{what(jobs[i])}; nothing was written"
+        )
+
     def give(k: int) -> None:
         if todo:
             i = todo.pop()
-            conns[k].send((i, jobs[i]))
             busy[k] = i
+            try:
+                conns[k].send((i, jobs[i]))
+            except OSError:  # it died between its last result and this job
+                raise died(k, i) from None
 
     try:
         for _ in range(min(workers, len(jobs))):
@@ -295,11 +305,7 @@ def map_workers(jobs: list, workers: int, on_done=lambda: None, what=lambda job:
                         raise EOFError
                     i, ok, val = conns[k].recv()
                 except (EOFError, OSError):
-                    procs[k].join(5)
-                    raise DatasetError(
-                        f"a packing worker died ({_signal_name(procs[k].exitcode)}) while packing "
-                        f"{what(jobs[busy[k]])}; nothing was written"
-                    ) from None
+                    raise died(k, busy[k]) from None
                 if not ok:
                     raise val
                 results[i] = val
