@@ -18,11 +18,25 @@ EXIT_INTERNAL = 1
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM, delivered like Ctrl-C so every ``finally`` runs and finished results are kept."""
+    """SIGTERM (or SIGHUP: the terminal or ssh session went away), delivered like Ctrl-C so every
+    ``finally`` runs and finished results are kept; ``exit_code`` is 128 + the signal's number."""
+
+    def __init__(self, signum: int = signal.SIGTERM):
+        super().__init__(signum)
+        self.signum = int(signum)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+#: Signals that end a command the way SIGTERM does (finished results kept).  SIGHUP only where it is
+#: not ignored already (``nohup`` ignores it: then it stays ignored).
+TERMINATING = (signal.SIGTERM, *((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ()))
 
 
 def _on_sigterm(signum, frame):
-    raise Terminated()
+    raise Terminated(signum)
 
 
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
@@ -38,17 +52,19 @@ def cli_entry(fn):
     @functools.wraps(fn)
     def wrapper(argv=None):
         warnings.formatwarning = _one_line_warning  # a warning is one "warning: …" line, no source echo
-        old = None
+        old = {}
         if threading.current_thread() is threading.main_thread():
-            old = signal.signal(signal.SIGTERM, _on_sigterm)
+            for sig in TERMINATING:
+                if sig == signal.SIGTERM or signal.getsignal(sig) is signal.SIG_DFL:
+                    old[sig] = signal.signal(sig, _on_sigterm)
         try:
             return fn(argv) or 0
         except KsaprError as e:
             print(f"error: {e}", file=sys.stderr)
             return EXIT_USAGE
-        except Terminated:
+        except Terminated as e:
             print("terminated", file=sys.stderr)
-            return 143
+            return e.exit_code
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
@@ -62,8 +78,8 @@ def cli_entry(fn):
             print("error: out of memory", file=sys.stderr)
             return EXIT_INTERNAL
         finally:
-            if old is not None:
-                signal.signal(signal.SIGTERM, old)
+            for sig, h in old.items():
+                signal.signal(sig, h)
 
     return wrapper
 

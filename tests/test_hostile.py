@@ -640,7 +640,8 @@ def test_sigkill_of_packer_leaves_no_orphans_and_next_run_cleans_temps(tmp_path)
     record("faults", "stale_temp_removed_by_next_run", not stale.exists() and out.is_file())
 
 
-def test_sigterm_keeps_finished_results(env, tmp_path):
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])  # SIGHUP: the terminal / ssh session went away
+def test_sigterm_keeps_finished_results(env, tmp_path, sig):
     root, pf = _frames_with(env, tmp_path, {})
     names = read_poses(pf)
     from ksapr.posefile import PoseSet
@@ -663,12 +664,13 @@ def test_sigterm_keeps_finished_results(env, tmp_path):
         if tmps and tmps[0].read_text().count("\n") >= 3:
             break
         time.sleep(0.05)
-    p.send_signal(signal.SIGTERM)
+    p.send_signal(getattr(signal, sig))
     _, err = p.communicate(timeout=60)
     rows = out.read_text().splitlines() if out.is_file() else []
-    ok = p.returncode == 143 and len(rows) >= 3 and all(json.loads(r)["name"] for r in rows)
+    ok = p.returncode == 128 + getattr(signal, sig) and len(rows) >= 3 and all(json.loads(r)["name"] for r in rows)
     ok &= not list(tmp_path.glob(f".{out.name}.ksapr-tmp.*")) and "Traceback" not in err
-    record("faults", "sigterm_keeps_results", ok, f"rc {p.returncode}, {len(rows)} rows, {err[-300:]!r}")
+    case = "sigterm_keeps_results" if sig == "SIGTERM" else f"{sig.lower()}_keeps_results"
+    record("faults", case, ok, f"rc {p.returncode}, {len(rows)} rows, {err[-300:]!r}")
 
 
 def test_outputs_honour_the_umask(env, tmp_path):

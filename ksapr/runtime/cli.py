@@ -248,7 +248,7 @@ def run_main(argv=None) -> int:
                         break
                     good = fh.tell()
         except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: keep what was written
-            interrupted = 143 if isinstance(e, Terminated) else 130
+            interrupted = e.exit_code if isinstance(e, Terminated) else 130
     if write_error is not None:
         results = results[:-1]  # the frame whose line could not be written is not kept anywhere
     if a.kept:
