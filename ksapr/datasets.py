@@ -31,7 +31,7 @@ import numpy as np
 from ksapr.errors import DatasetError, PoseError
 from ksapr.io import TEXT_LIMIT, read_json_bounded, read_text_bounded
 from ksapr.params import KS_DEFAULTS, KsParams
-from ksapr.pose import MAX_ABS_POSITION, matrix_to_pose, quat_conjugate, rotation_problem
+from ksapr.pose import MAX_ABS_POSITION, ROTATION_TOLERANCE, matrix_to_pose, quat_conjugate, rotation_problem
 from ksapr.posefile import PoseSet, parse_pose_lines, read_poses
 
 LAYOUTS = ("7scenes", "cambridge", "nerf", "posefile")
@@ -165,6 +165,10 @@ def _check_matrix(m: np.ndarray, where: str) -> None:
         raise DatasetError(f"{where}: expected a finite 4x4 camera-to-world matrix, got shape {m.shape}")
     if np.abs(m[:3, 3]).max() > MAX_ABS_POSITION:
         raise DatasetError(f"{where}: position beyond ±{MAX_ABS_POSITION:g} scene units; not a real pose")
+    if np.abs(m[3] - (0.0, 0.0, 0.0, 1.0)).max() > ROTATION_TOLERANCE:
+        raise DatasetError(
+            f"{where}: the bottom row is {m[3].tolist()}, expected [0, 0, 0, 1]; not a rigid camera pose"
+        )
     why = rotation_problem(m[:3, :3])
     if why is not None:
         raise DatasetError(f"{where}: the rotation part is {why}; not a camera pose")

@@ -1222,6 +1222,30 @@ def test_pose_matrices_must_be_rotations(tmp_path, capsys, name):
     call(export_main, ["db", s7, "--out", out, "--quiet"], capsys, c, f"7scenes_{name}")
 
 
+BOTTOM_ROWS = {"w_2": [0, 0, 0, 2], "projective": [1, 0, 0, 1], "zeros": [0, 0, 0, 0], "w_nan": [0, 0, 0, float("nan")]}
+
+
+@pytest.mark.parametrize("name", sorted(BOTTOM_ROWS))
+def test_pose_matrices_must_be_rigid_transforms(tmp_path, capsys, name):
+    """A 4x4 camera-to-world matrix whose rotation is one but whose bottom row is not [0, 0, 0, 1] (a
+    projective or scaled matrix) is refused, in transforms.json and in a 7-Scenes pose file."""
+    c = "matrices"
+    row = BOTTOM_ROWS[name]
+
+    def bottom(m):
+        m = np.array(m, dtype=np.float64)
+        m[3] = row
+        return m
+
+    root = _nerf_with(tmp_path, lambda m, r: {**m, "frames": [m["frames"][0], {**m["frames"][1], "transform_matrix": bottom(m["frames"][1]["transform_matrix"]).tolist()}, *m["frames"][2:]]})  # fmt: skip
+    out = tmp_path / "o.ksdb"
+    call(export_main, ["db", root, "--out", out, "--quiet"], capsys, c, f"nerf_bottom_row_{name}")
+    s7 = make_7scenes(tmp_path / "s7", n=2, seqs=(1, 2), train=(1,))
+    pf = s7 / "seq-01/frame-000001.pose.txt"
+    np.savetxt(pf, bottom(np.loadtxt(pf)))
+    call(export_main, ["db", s7, "--out", out, "--quiet"], capsys, c, f"7scenes_bottom_row_{name}")
+
+
 def test_real_rotations_within_tolerance_still_pack(tmp_path, capsys):
     """A rotation with 1e-6 noise (what real datasets hold: the fox capture is within 1.2e-6) packs."""
     rng = np.random.default_rng(1)
