@@ -1185,6 +1185,68 @@ def test_model_metadata_is_checked_against_the_graph_and_bounds(env, tmp_path, c
     record("metadata", f"run_{name}_nothing_written", not out.exists())
 
 
+def _model_with_interface(path: Path, in_type: str = "FLOAT", out_type: str = "FLOAT", out_dims: int = 7) -> Path:
+    """A constant APR whose input / 'pose' output have the given element types and pose width (casts
+    inside, so onnxruntime loads it): a graph that loads but is not the canonical interface."""
+    import onnx
+    from onnx import TensorProto as TP
+    from onnx import helper
+
+    nodes = [helper.make_node("Cast", ["image"], ["f"], to=TP.FLOAT),
+             helper.make_node("ReduceMean", ["f"], ["m"], axes=[1, 2, 3], keepdims=0),
+             helper.make_node("Unsqueeze", ["m", "ax"], ["m2"]),
+             helper.make_node("Mul", ["m2", "zero"], ["z"]),
+             helper.make_node("Add", ["z", "base"], ["p"]),
+             helper.make_node("Cast", ["p"], ["pose"], to=getattr(TP, out_type))]  # fmt: skip
+    base = ([0.0, 0, 0, 1, 0, 0, 0] + [0.0] * out_dims)[:out_dims]
+    g = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("image", getattr(TP, in_type), ["N", 3, 32, 32])],
+        [helper.make_tensor_value_info("pose", getattr(TP, out_type), ["N", out_dims])],
+        [
+            helper.make_tensor("base", TP.FLOAT, [1, out_dims], base),
+            helper.make_tensor("zero", TP.FLOAT, [], [0.0]),
+            helper.make_tensor("ax", TP.INT64, [1], [1]),
+        ],
+    )
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)])
+    e = m.metadata_props.add()
+    e.key, e.value = "ksapr.preprocess", json.dumps({"rule": "resize", "size": [32, 32]})
+    onnx.save(m, str(path))
+    return path
+
+
+INTERFACE_CASES = {
+    "input_uint8": {"in_type": "UINT8"},
+    "input_float16": {"in_type": "FLOAT16"},
+    "input_double": {"in_type": "DOUBLE"},
+    "pose_width_3": {"out_dims": 3},
+    "pose_width_9": {"out_dims": 9},
+    "pose_int64": {"out_type": "INT64"},
+}
+
+
+@pytest.mark.parametrize("name", sorted(INTERFACE_CASES))
+def test_a_graph_that_loads_but_is_not_the_interface_is_refused(env, tmp_path, capsys, name):
+    """Before: each loaded, then every frame was bad_image (input type) or invalid_pose (pose width),
+    and the run exited 0."""
+    m = _model_with_interface(tmp_path / f"{name}.onnx", **INTERFACE_CASES[name])
+    out = tmp_path / "o.jsonl"
+    argv = ["--db", env["db"], "--model", m, "--image-root", env["root"], "--out", out, "--quiet"]
+    call(run_main, argv, capsys, "metadata", f"interface_{name}")
+    record("metadata", f"interface_{name}_nothing_written", not out.exists())
+
+
+def test_the_canonical_interface_still_loads(tmp_path):
+    from ksapr.runtime.apr import OnnxApr
+
+    assert OnnxApr(_model_with_interface(tmp_path / "ok.onnx")).infer(np.zeros((1, 3, 32, 32), np.float32)).shape == (
+        1,
+        7,
+    )
+
+
 def _rot(m: np.ndarray, r: np.ndarray) -> list:
     m = np.array(m, dtype=np.float64)
     m[:3, :3] = m[:3, :3] @ r

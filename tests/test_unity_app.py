@@ -127,6 +127,18 @@ def synth_bundle(tmp_path_factory, tools):
     return d, root
 
 
+def test_app_next_frame_submitted_from_on_result_keeps_its_own_capture_pose(synth_bundle):
+    """A subscriber that calls TrySubmit from inside OnResult (the natural loop) must not move the
+    delivered keyframe's anchor to the next frame's capture pose; a subscriber that throws must not
+    cost the keyframe its OnPose."""
+    d, root = synth_bundle
+    a = simulate_app(str(d / "b"), str(d / "gt.txt"), str(root), "fast", "", rounds=1, resubmit=True, compare=False)
+    rs = a["resubmit"]
+    assert rs["submitted"] == rs["results"] >= 4 and rs["keyframes"] >= 2, rs
+    assert rs["keyframe_poses"] == rs["keyframes"], rs
+    assert max(rs["anchor_error_cm"]) <= 0.5, rs
+
+
 def test_app_android_streaming_assets(synth_bundle):
     """Android: StreamingAssets inside the APK — the manifest through UnityWebRequest, the database
     extracted once to persistentDataPath and checked against the manifest's digest; desktop reads files."""

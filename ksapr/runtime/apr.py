@@ -182,6 +182,7 @@ def read_model_info(session, path) -> ModelInfo:
     except ModelExportError as e:
         raise ModelExportError(f"{path}: {e}") from None
     check_input_shape(ins[0].shape, rule, path)
+    check_interface(ins[0], next(o for o in session.get_outputs() if o.name == "pose"), path)
     return ModelInfo(
         m.get("architecture", "unknown"),
         rule,
@@ -204,6 +205,23 @@ def check_input_shape(shape, rule: PreprocessRule, path) -> None:
         raise ModelExportError(
             f"{path}: metadata 'ksapr.preprocess' says input {list(rule.size)}, the graph takes {hw}; "
             "re-export the model (ksapr-export model)"
+        )
+
+
+def check_interface(inp, pose, path) -> None:
+    """The canonical interface's types: a float32 image in, a float32 ``[N, 7]`` pose out (a fixed
+    dimension must say so; a symbolic one accepts it).  Anything else would load, then fail or be
+    ``invalid_pose`` on every frame."""
+    if inp.type != "tensor(float)":
+        raise ModelExportError(
+            f"{path}: the graph's input '{inp.name}' is {inp.type}, expected tensor(float) (float32)"
+        )
+    shape = list(pose.shape or [])  # empty: the graph does not say (checked on the first frame)
+    bad_shape = bool(shape) and (len(shape) != 2 or (isinstance(shape[1], int) and shape[1] != 7))
+    if pose.type != "tensor(float)" or bad_shape:
+        raise ModelExportError(
+            f"{path}: the graph's output 'pose' is {pose.type} {shape}, expected tensor(float) [N, 7] "
+            "(x y z qw qx qy qz); re-export the model (ksapr-export model)"
         )
 
 

@@ -84,12 +84,15 @@ def simulate_app(
     rounds: int = 2,
     compare: bool = True,
     damage_db: str | None = None,
+    resubmit: bool = False,
 ) -> dict:
     """Run the harness; the report ``ksapr-export unity --simulate BUNDLE --app --json`` prints.
 
     ``damage_db`` ("truncate" | "flip") injects a load fault: the harness's StreamingAssets are then a
     copy whose database is damaged that way, made after the bundle itself was verified (a verifier never
-    runs a bundle whose files fail the manifest, so a damaged bundle would never reach the component)."""
+    runs a bundle whose files fail the manifest, so a damaged bundle would never reach the component).
+    ``resubmit``: also run a component whose OnResult subscriber submits the next frame, beside a
+    subscriber that throws (report ``resubmit``: results, keyframes, keyframe poses, anchor errors)."""
     from ksapr.cache import temp_dir
     from ksapr.imageio import read_image
     from ksapr.runtime.apr import PreprocessRule
@@ -124,7 +127,7 @@ def simulate_app(
                 "--poses", str(pred), "--image-root", str(image_root), "--mode", mode, "--faults", ",".join(kinds),
                 "--nocand", str(nocand), "--dump", str(tmp / "dump"), "--dump-n", str(dump_n), "--latency", str(latency),
                 "--tick-ms", str(tick_ms), "--platform", platform, "--persistent", str(tmp / "persistent"),
-                "--rounds", str(rounds), "--out", str(out)]  # fmt: skip
+                "--rounds", str(rounds), "--resubmit", "1" if resubmit else "0", "--out", str(out)]  # fmt: skip
         env = {**os.environ, "LD_LIBRARY_PATH": f"{libdir}:{os.environ.get('LD_LIBRARY_PATH', '')}"}
         r = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=3600)
         if r.returncode != 0 or not out.is_file():
@@ -169,6 +172,7 @@ def simulate_app(
     report["live_mats_max"] = {str(x["frames"]): x["live_mats_max"] for x in runs}
     report["mat_allocs_per_frame"] = {str(x["frames"]): x["mat_allocs"] / x["frames"] for x in runs}  # steady state: 0
     report["no_candidate_runs"] = runs
+    report["resubmit"] = raw.get("resubmit")  # TrySubmit from inside OnResult, beside a throwing subscriber
     for k in ("live_mats_end", "mats_finalized_undisposed", "live_tensors_end", "live_workers_end"):
         report[k] = raw[k]
     cap, dlv = raw["anchor_error_cm"], raw["anchor_error_cm_delivery_time"]

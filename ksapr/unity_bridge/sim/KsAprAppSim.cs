@@ -391,6 +391,36 @@ static class KsAprAppSim
             Invoke(cl, "OnDestroy");
         }
 
+        // 6. Subscriber code that submits the next frame from inside OnResult (the natural "next frame when
+        // this one is done" loop), and a subscriber that throws: each keyframe's anchor still comes from
+        // that frame's own capture pose, and OnPose still fires for it.
+        phaseNow = "resubmit";
+        if (Arg("resubmit", "0") == "1")
+        {
+            var rl = NewLocalizer("resubmit", true, true);
+            int next = 0, results = 0, keyframes = 0, keyPoses = 0;
+            var errs = new List<double>();
+            rl.OnResult.AddListener(r =>
+            {
+                results++;
+                if (r.Keyframe) keyframes++;
+                if (next < frames.Count) { Capture(frames[next]); if (rl.TrySubmit(frames[next].Tex, frames[next].Name)) next++; }
+            });
+            rl.OnResult.AddListener(r => { throw new InvalidOperationException("a subscriber's bug"); });
+            rl.OnPose.AddListener((p, q, kf) =>
+            {
+                if (!kf) return;
+                keyPoses++;
+                errs.Add(100.0 * ((Vector3)rl.WorldFromSession.GetColumn(3) - (Vector3)W.GetColumn(3)).magnitude);
+            });
+            Capture(frames[0]);
+            if (rl.TrySubmit(frames[0].Tex, frames[0].Name)) next = 1;
+            for (int t = 0; rl.Busy && t < 200000; t++) Tick(rl);
+            outp.Append("\"resubmit\":{\"submitted\":" + next + ",\"results\":" + results + ",\"keyframes\":" + keyframes + ",\"keyframe_poses\":" + keyPoses
+                + ",\"anchor_error_cm\":[" + string.Join(",", errs.Select(D)) + "]},");
+            Invoke(rl, "OnDestroy");
+        }
+
         long resident = loc.Database.ResidentBytes, bound = loc.Database.CacheBound, index = loc.Database.IndexBytes;
         int pendingMain = loc.PendingTasks;
         Invoke(loc, "OnDestroy");

@@ -408,15 +408,20 @@ namespace KsApr
 
         void Deliver(FrameResult r)
         {
+            // This frame's capture pose, read before any subscriber runs: a subscriber may TrySubmit the
+            // next frame from OnResult (which records that frame's capture pose).
+            bool wasCaptured = captured;
+            Matrix4x4 sessionFromCamera = captureSessionFromCamera;
+            try { OnResult.Invoke(r); }
+            catch (Exception e) { Debug.LogException(e); }  // a listener's exception never stops the localizer
             try
             {
-                OnResult.Invoke(r);
-                if (r.Keyframe)
+                if (r.Keyframe && db != null)
                 {
                     PoseConversion.DatasetToUnity(r.T, r.Q, db.CameraAxes, out Vector3 p, out Quaternion q);
-                    if (captured)
+                    if (wasCaptured)
                     {
-                        worldFromSession = Matrix4x4.TRS(p, q, Vector3.one) * captureSessionFromCamera.inverse;
+                        worldFromSession = Matrix4x4.TRS(p, q, Vector3.one) * sessionFromCamera.inverse;
                         anchored = true;
                     }
                     OnPose.Invoke(p, q, true);
