@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import stat
 import subprocess
@@ -639,7 +640,8 @@ def test_sigkill_of_packer_leaves_no_orphans_and_next_run_cleans_temps(tmp_path)
     record("faults", "stale_temp_removed_by_next_run", not stale.exists() and out.is_file())
 
 
-def test_sigterm_keeps_finished_results(env, tmp_path):
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])  # SIGHUP: the terminal / ssh session went away
+def test_sigterm_keeps_finished_results(env, tmp_path, sig):
     root, pf = _frames_with(env, tmp_path, {})
     names = read_poses(pf)
     from ksapr.posefile import PoseSet
@@ -662,12 +664,13 @@ def test_sigterm_keeps_finished_results(env, tmp_path):
         if tmps and tmps[0].read_text().count("\n") >= 3:
             break
         time.sleep(0.05)
-    p.send_signal(signal.SIGTERM)
+    p.send_signal(getattr(signal, sig))
     _, err = p.communicate(timeout=60)
     rows = out.read_text().splitlines() if out.is_file() else []
-    ok = p.returncode == 143 and len(rows) >= 3 and all(json.loads(r)["name"] for r in rows)
+    ok = p.returncode == 128 + getattr(signal, sig) and len(rows) >= 3 and all(json.loads(r)["name"] for r in rows)
     ok &= not list(tmp_path.glob(f".{out.name}.ksapr-tmp.*")) and "Traceback" not in err
-    record("faults", "sigterm_keeps_results", ok, f"rc {p.returncode}, {len(rows)} rows, {err[-300:]!r}")
+    case = "sigterm_keeps_results" if sig == "SIGTERM" else f"{sig.lower()}_keeps_results"
+    record("faults", case, ok, f"rc {p.returncode}, {len(rows)} rows, {err[-300:]!r}")
 
 
 def test_outputs_honour_the_umask(env, tmp_path):
@@ -798,6 +801,43 @@ def test_simulate_never_runs_bundle_code_it_has_not_proved_the_kits(env, tmp_pat
     record("bundle code", f"{case}_not_executed", not marker.exists(), "code execution: the bundle's C# ran")
 
 
+def _rt(b: Path) -> Path:
+    return next(b.glob("Packages/*/Runtime"))
+
+
+def _json_edit(p: Path, **over) -> None:
+    p.write_text(json.dumps({**json.loads(p.read_text()), **over}))
+
+
+_EVIL_CS = 'public static class Evil { static Evil() { System.IO.File.WriteAllText("ran.txt", "x"); } }\n'
+#: Code or build input Unity would compile, load or fetch, listed in a resealed manifest: --verify
+#: must refuse each (only the kit's own files, with the kit's package.json and .asmdef, are a bundle).
+FOREIGN_CODE_CASES = {
+    "upper_case_extension": lambda b: (b / "Assets" / "Evil.CS").write_text(_EVIL_CS),
+    "mixed_case_extension_in_runtime": lambda b: (_rt(b) / "Evil.Cs").write_text(_EVIL_CS),
+    "managed_plugin_dll": lambda b: ((b / "Assets" / "Plugins").mkdir(), (b / "Assets" / "Plugins" / "e.dll").write_bytes(b"MZ" + bytes(64))),
+    "native_plugin_so": lambda b: (b / "Assets" / "libe.so").write_bytes(b"\x7fELF" + bytes(64)),
+    "compiler_response_file": lambda b: (b / "Assets" / "csc.rsp").write_text("-r:e.dll\n-define:E\n"),
+    "second_asmdef": lambda b: (b / "Assets" / "E.asmdef").write_text(json.dumps({"name": "E"})),
+    "asmdef_unsafe_precompiled": lambda b: _json_edit(_rt(b) / "KsApr.Runtime.asmdef", allowUnsafeCode=True, precompiledReferences=["e.dll"]),
+    "package_json_extra_field": lambda b: _json_edit(next(b.glob("Packages/*/package.json")), scopedRegistries=[{"url": "http://e"}]),
+    "project_manifest_git_dependency": lambda b: (b / "Packages" / "manifest.json").write_text(json.dumps({"dependencies": {"com.e": "https://e/x.git"}})),
+    "kit_script_copied_elsewhere": lambda b: shutil.copy(_rt(b) / "KsAprRetrieval.cs", b / "Assets" / "KsAprRetrieval.cs"),
+    "kit_sim_script_added": lambda b: shutil.copy(Path(__file__).parents[1] / "ksapr" / "unity_bridge" / "sim" / "KsAprSimulate.cs", _rt(b) / "KsAprSimulate.cs"),
+    "webgl_jslib": lambda b: (b / "Assets" / "e.jslib").write_text("mergeInto(LibraryManager.library, {});"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(FOREIGN_CODE_CASES))
+def test_verify_refuses_foreign_code_even_when_the_manifest_lists_it(env, tmp_path, capsys, name):
+    from hostile import reseal
+
+    b = _copy_bundle(env, tmp_path)
+    FOREIGN_CODE_CASES[name](b)
+    reseal(b)
+    call(export_main, ["unity", "--verify", b], capsys, "bundle code", f"foreign_{name}")
+
+
 SYMLINK_CASES = {
     "folder_link_to_etc": lambda b: (b / "Assets" / "etclink").symlink_to("/etc"),
     "folder_link_deep": lambda b: (next(b.glob("Packages/*/Runtime")) / "more").symlink_to("/usr/share"),
@@ -895,6 +935,37 @@ def test_a_cache_folder_that_is_not_private_is_not_used(env, tmp_path, capsys, m
             st = os.lstat(bad)
             ok = stat.S_ISDIR(st.st_mode) and stat.S_IMODE(st.st_mode) == 0o700 and "C# reader: ok" in out
             record(c, f"{name}_replaced_by_a_private_folder", ok, oct(st.st_mode))
+
+
+def _link_owned_by_other(t: Path) -> Path:
+    (t / "real").mkdir(0o700)
+    (t / "link").symlink_to(t / "real")
+    os.lchown(t / "link", 12345, 12345)  # its owner can delete it and point it elsewhere at any time
+    return t / "link" / "cache"
+
+
+def _link_into_other_users_folder(t: Path) -> Path:
+    (t / "home").mkdir(0o755)
+    (t / "home" / "real").mkdir(0o700)  # ours, but inside a folder the other user can rename it out of
+    os.chown(t / "home", 12345, 12345)
+    (t / "link").symlink_to(t / "home" / "real")
+    return t / "link" / "cache"
+
+
+CACHE_PATH_CASES = {"ancestor_link_owned_by_other": _link_owned_by_other,
+                    "link_into_other_users_folder": _link_into_other_users_folder}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(CACHE_PATH_CASES))
+def test_a_cache_reached_through_another_users_link_is_not_used(tmp_path, monkeypatch, name):
+    if os.getuid() != 0:
+        pytest.skip("chown to another user needs root")
+    from ksapr.cache import CacheWarning, private_dir
+
+    _cache_env(monkeypatch, CACHE_PATH_CASES[name](tmp_path))
+    with pytest.warns(CacheWarning, match="uid 12345"):
+        d = private_dir("csharp")
+    record("caches", f"path_{name}_not_used", d is None, f"used {d}")
 
 
 def _split_cache(env, tmp_path, monkeypatch) -> tuple[Path, str]:
@@ -996,6 +1067,33 @@ def test_a_dead_worker_fails_the_packing_at_once_naming_image_and_signal(tmp_pat
     )
 
 
+def test_a_worker_killed_between_two_images_fails_the_packing_in_one_line(tmp_path):
+    """The worker dies after delivering a result and before it is handed its next image: the parent's
+    hand-over hits a closed pipe, which must be the same one-line error, not a BrokenPipeError."""
+    import multiprocessing as mp
+
+    from ksapr.errors import DatasetError
+    from ksapr.export.dbpack import map_workers
+
+    ds = load_dataset(make_7scenes(tmp_path / "s", n=6))
+    jobs = [(p, PackOptions(progress=False), False) for p in ds.paths]
+
+    def kill_workers():
+        for ch in mp.active_children():
+            if ch.name == "ksapr-pack":
+                os.kill(ch.pid, signal.SIGKILL)
+                ch.join(5)
+
+    try:
+        map_workers(jobs, 2, kill_workers)
+        outcome = "wrong: no error"
+    except DatasetError as e:
+        outcome = "ok" if "SIGKILL" in str(e) and ".png" in str(e) else f"wrong: {e}"
+    except BaseException as e:
+        outcome = f"crash: {type(e).__name__}: {e}"
+    record("worker death", "db_worker_killed_between_images_one_line", outcome == "ok", outcome)
+
+
 def _far_frames(env, tmp_path, n_frames: int) -> tuple[Path, Path]:
     """Phone-size frames (1920×1080) and a constant far-away pose: every frame abandons its SIFT."""
     import cv2
@@ -1087,6 +1185,68 @@ def test_model_metadata_is_checked_against_the_graph_and_bounds(env, tmp_path, c
     record("metadata", f"run_{name}_nothing_written", not out.exists())
 
 
+def _model_with_interface(path: Path, in_type: str = "FLOAT", out_type: str = "FLOAT", out_dims: int = 7) -> Path:
+    """A constant APR whose input / 'pose' output have the given element types and pose width (casts
+    inside, so onnxruntime loads it): a graph that loads but is not the canonical interface."""
+    import onnx
+    from onnx import TensorProto as TP
+    from onnx import helper
+
+    nodes = [helper.make_node("Cast", ["image"], ["f"], to=TP.FLOAT),
+             helper.make_node("ReduceMean", ["f"], ["m"], axes=[1, 2, 3], keepdims=0),
+             helper.make_node("Unsqueeze", ["m", "ax"], ["m2"]),
+             helper.make_node("Mul", ["m2", "zero"], ["z"]),
+             helper.make_node("Add", ["z", "base"], ["p"]),
+             helper.make_node("Cast", ["p"], ["pose"], to=getattr(TP, out_type))]  # fmt: skip
+    base = ([0.0, 0, 0, 1, 0, 0, 0] + [0.0] * out_dims)[:out_dims]
+    g = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("image", getattr(TP, in_type), ["N", 3, 32, 32])],
+        [helper.make_tensor_value_info("pose", getattr(TP, out_type), ["N", out_dims])],
+        [
+            helper.make_tensor("base", TP.FLOAT, [1, out_dims], base),
+            helper.make_tensor("zero", TP.FLOAT, [], [0.0]),
+            helper.make_tensor("ax", TP.INT64, [1], [1]),
+        ],
+    )
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)])
+    e = m.metadata_props.add()
+    e.key, e.value = "ksapr.preprocess", json.dumps({"rule": "resize", "size": [32, 32]})
+    onnx.save(m, str(path))
+    return path
+
+
+INTERFACE_CASES = {
+    "input_uint8": {"in_type": "UINT8"},
+    "input_float16": {"in_type": "FLOAT16"},
+    "input_double": {"in_type": "DOUBLE"},
+    "pose_width_3": {"out_dims": 3},
+    "pose_width_9": {"out_dims": 9},
+    "pose_int64": {"out_type": "INT64"},
+}
+
+
+@pytest.mark.parametrize("name", sorted(INTERFACE_CASES))
+def test_a_graph_that_loads_but_is_not_the_interface_is_refused(env, tmp_path, capsys, name):
+    """Before: each loaded, then every frame was bad_image (input type) or invalid_pose (pose width),
+    and the run exited 0."""
+    m = _model_with_interface(tmp_path / f"{name}.onnx", **INTERFACE_CASES[name])
+    out = tmp_path / "o.jsonl"
+    argv = ["--db", env["db"], "--model", m, "--image-root", env["root"], "--out", out, "--quiet"]
+    call(run_main, argv, capsys, "metadata", f"interface_{name}")
+    record("metadata", f"interface_{name}_nothing_written", not out.exists())
+
+
+def test_the_canonical_interface_still_loads(tmp_path):
+    from ksapr.runtime.apr import OnnxApr
+
+    assert OnnxApr(_model_with_interface(tmp_path / "ok.onnx")).infer(np.zeros((1, 3, 32, 32), np.float32)).shape == (
+        1,
+        7,
+    )
+
+
 def _rot(m: np.ndarray, r: np.ndarray) -> list:
     m = np.array(m, dtype=np.float64)
     m[:3, :3] = m[:3, :3] @ r
@@ -1122,6 +1282,30 @@ def test_pose_matrices_must_be_rotations(tmp_path, capsys, name):
     pf = s7 / "seq-01/frame-000001.pose.txt"
     np.savetxt(pf, np.array(_rot(np.loadtxt(pf), MATRIX_CASES[name])))
     call(export_main, ["db", s7, "--out", out, "--quiet"], capsys, c, f"7scenes_{name}")
+
+
+BOTTOM_ROWS = {"w_2": [0, 0, 0, 2], "projective": [1, 0, 0, 1], "zeros": [0, 0, 0, 0], "w_nan": [0, 0, 0, float("nan")]}
+
+
+@pytest.mark.parametrize("name", sorted(BOTTOM_ROWS))
+def test_pose_matrices_must_be_rigid_transforms(tmp_path, capsys, name):
+    """A 4x4 camera-to-world matrix whose rotation is one but whose bottom row is not [0, 0, 0, 1] (a
+    projective or scaled matrix) is refused, in transforms.json and in a 7-Scenes pose file."""
+    c = "matrices"
+    row = BOTTOM_ROWS[name]
+
+    def bottom(m):
+        m = np.array(m, dtype=np.float64)
+        m[3] = row
+        return m
+
+    root = _nerf_with(tmp_path, lambda m, r: {**m, "frames": [m["frames"][0], {**m["frames"][1], "transform_matrix": bottom(m["frames"][1]["transform_matrix"]).tolist()}, *m["frames"][2:]]})  # fmt: skip
+    out = tmp_path / "o.ksdb"
+    call(export_main, ["db", root, "--out", out, "--quiet"], capsys, c, f"nerf_bottom_row_{name}")
+    s7 = make_7scenes(tmp_path / "s7", n=2, seqs=(1, 2), train=(1,))
+    pf = s7 / "seq-01/frame-000001.pose.txt"
+    np.savetxt(pf, bottom(np.loadtxt(pf)))
+    call(export_main, ["db", s7, "--out", out, "--quiet"], capsys, c, f"7scenes_bottom_row_{name}")
 
 
 def test_real_rotations_within_tolerance_still_pack(tmp_path, capsys):
