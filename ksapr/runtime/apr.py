@@ -215,9 +215,7 @@ def check_interface(inp, pose, path) -> None:
     dimension must say so; a symbolic one accepts it).  Anything else would load, then fail or be
     ``invalid_pose`` on every frame."""
     if inp.type != "tensor(float)":
-        raise ModelLoadError(
-            f"{path}: the graph's input '{inp.name}' is {inp.type}, expected tensor(float) (float32)"
-        )
+        raise ModelLoadError(f"{path}: the graph's input '{inp.name}' is {inp.type}, expected tensor(float) (float32)")
     shape = list(pose.shape or [])  # empty: the graph does not say (checked on the first frame)
     bad_shape = bool(shape) and (len(shape) != 2 or (isinstance(shape[1], int) and shape[1] != 7))
     if pose.type != "tensor(float)" or bad_shape:
