@@ -143,6 +143,9 @@ def run_model(a) -> int:
 
 
 def _add_unity(sub):
+    from ksapr.unity_bridge.app_sim import LAYOUTS as OPENCV_LAYOUTS
+    from ksapr.unity_bridge.bundle import ORIENTATIONS
+
     p = add_subparser(sub, "unity", "assemble (or --verify) a Unity + OpenCVforUnity bundle")
     p.add_argument("--model", help="exported ONNX APR")
     p.add_argument("--db", help=".ksdb database")
@@ -175,12 +178,12 @@ def _add_unity(sub):
     p.add_argument(
         "--opencv-layout",
         default="3.0.2",
-        choices=["3.0.2", "3.0.4"],
+        choices=sorted(OPENCV_LAYOUTS),
         help="with --simulate --app: the OpenCV for Unity API layout to compile against (3.0.0–3.0.2, or 3.0.4)",
     )
     p.add_argument(
         "--orientation",
-        choices=["landscape_left", "portrait", "landscape_right", "portrait_upside_down"],
+        choices=ORIENTATIONS,
         help="the orientation the APR was trained in, relative to the camera sensor's landscape image "
         "(default: the model's metadata, else landscape_left); recorded in manifest.json",
     )
