@@ -78,6 +78,7 @@ TARGETS = {
             "tests/test_boundaries.py::test_smallest_frame_the_selector_takes",
             "tests/test_boundaries.py::test_apr_output_checks_and_double_precision",
             "tests/test_boundaries.py::test_stage_timings_first_image_and_the_luma_plane",
+            "tests/test_boundaries.py::test_a_failing_frame_and_a_failing_database_block_are_results_with_the_frames_name",
             "tests/test_runtime.py::test_wrong_poses_rejected",
             "tests/test_runtime.py::test_bad_frames_do_not_stop_the_loop",
             "tests/test_runtime.py::test_onnx_source_invalid_pose_and_conventions",

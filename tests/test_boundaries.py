@@ -324,3 +324,36 @@ def test_stage_timings_first_image_and_the_luma_plane(lab, monkeypatch):
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         f = sel.process_frame(CameraFrame(test.names[0], bgr=np.zeros_like(img), luma=gray))
         assert f.matches == r.matches
+
+
+def test_a_failing_frame_and_a_failing_database_block_are_results_with_the_frames_name(lab, tmp_path, monkeypatch):
+    """An exception inside a frame → ``bad_image`` (its name, not a keyframe, the error led by the
+    exception's type); a stored block that fails its check on first read (``DatabaseFormatError``) →
+    ``bad_database``, likewise; the loop goes on either way."""
+    from ksapr.errors import DatabaseFormatError
+    from ksapr.runtime.selector import KeyframeSelector, Reason, SelectorOptions
+
+    _, db, gt, test = lab
+    name = test.names[0]
+    with KeyframeSelector(SelectorOptions(db, predictions=str(gt), mode="paper")) as sel:
+        r = sel.process_file(tmp_path / "missing.png", name)
+        assert (r.name, r.keyframe, r.reason) == (name, False, Reason.BAD_IMAGE)
+        assert r.error.endswith("missing.png: no such image"), r.error
+        frame = np.full((64, 64), 128, np.uint8)
+        assert sel.process(frame, name).reason in (Reason.KEYFRAME, Reason.FEW_MATCHES)  # the block reads fine
+
+        for exc, reason, error in (
+            (ValueError("boom"), Reason.BAD_IMAGE, "ValueError: boom"),
+            (DatabaseFormatError("image 0: stored block checksum mismatch"), Reason.BAD_DATABASE,
+             "image 0: stored block checksum mismatch"),
+        ):  # fmt: skip
+
+            def fail(*_, exc=exc):
+                raise exc
+
+            monkeypatch.setattr(sel.db, "features", fail)
+            monkeypatch.setattr(sel.db, "image", fail)
+            r = sel.process(frame, name)
+            assert (r.name, r.keyframe, r.reason, r.error) == (name, False, reason, error)
+        monkeypatch.undo()
+        assert sel.process(frame, name).reason in (Reason.KEYFRAME, Reason.FEW_MATCHES)  # the loop goes on
