@@ -129,6 +129,8 @@ EQUIVALENT: list[tuple[str, int, str, str]] = [
     ("retrieval", 251, "np.arange(tot, ", "numpy's default integer is int64 here"),
     ("retrieval", 252, "np.arange(m, ", "numpy's default integer is int64 here"),
     ("pose_conversion", 25, "np.asarray(t, ", "t @ WORLD_FLIP.T yields float64 from any numeric t"),
+    ("selector", 298, " == self.cv_threads", "OpenCV's thread count changes only the speed: SIFT's output is the same"),
+    ("selector", 299, "setNumThreads(None)", "OpenCV's thread count changes only the speed: SIFT's output is the same"),
     ("selector", 341, "2", "numpy takes any negative size as the one unknown dimension: reshape(-2) = reshape(-1)"),
     ("selector", 357, "key=None", "an unkeyed match prepares the same side again: same count, only slower"),
     ("selector", 357, "self.ratio, )", "an unkeyed match prepares the same side again: same count, only slower"),

@@ -321,6 +321,9 @@ def test_stage_timings_first_image_and_the_luma_plane(lab, monkeypatch):
         assert r.matches > 0
         for stage in ("retrieve", "db_features", "match", "query_features"):
             assert r.timings[stage] == tick, stage
+        n = r.timings["total"] / tick  # the whole frame: a whole number of ticks, more than its stages'
+        stages = sum(r.timings[s] for s in ("retrieve", "db_features", "match", "query_features")) / tick
+        assert n == int(n) and stages < n < 200, r.timings
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         f = sel.process_frame(CameraFrame(test.names[0], bgr=np.zeros_like(img), luma=gray))
         assert f.matches == r.matches
